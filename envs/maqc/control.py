@@ -19,8 +19,8 @@ from jax import Array
 from envs.maqc import rotation as rot
 from envs.maqc.constants import CF2X, DYN_A, PIDGains
 
-ACTION_LAYERS = ("RPM", "DYN", "PID")
-ACTION_SIZE = {"RPM": 4, "DYN": 4, "PID": 3}
+ACTION_LAYERS = ("RPM", "DYN", "PID", "ONE_D_RPM", "ONE_D_DYN", "ONE_D_PID")
+ACTION_SIZE = {"RPM": 4, "DYN": 4, "PID": 3, "ONE_D_RPM": 1, "ONE_D_DYN": 1, "ONE_D_PID": 1}
 
 
 def rpm_action(a: Array, c: CF2X) -> Array:
@@ -28,8 +28,17 @@ def rpm_action(a: Array, c: CF2X) -> Array:
     return c.hover_rpm * (1.0 + 0.05 * a)
 
 
+def one_d_rpm_action(a: Array, c: CF2X) -> Array:
+    """ONE_D_RPM: the scalar [A, 1] on all four motors."""
+    return jnp.repeat(rpm_action(a, c), 4, axis=-1)
+
+
 def dyn_thrust_torques(a: Array, c: CF2X) -> Array:
     """Requested (T [N], tau_x, tau_y, tau_z [N m]) [A, 4] of the DYN layer."""
+    if a.shape[-1] == 1:  # ONE_D_DYN: T = GRAVITY (1 + 0.05 a0), zero torques
+        t = c.gravity * (1.0 + 0.05 * a[..., 0])
+        z = jnp.zeros_like(t)
+        return jnp.stack([t, z, z, z], axis=-1)
     return jnp.stack(
         [
             c.gravity * (a[..., 0] + 1.0),
@@ -84,7 +93,10 @@ def nnls4(a_mat: np.ndarray, b: Array) -> tuple[Array, Array]:
 
 
 def dyn_action(a: Array, c: CF2X) -> tuple[Array, Array]:
-    """[A, 4] action -> (RPM [A, 4], NNLS used [A]) of the DYN layer (§6.2). No MAX_RPM clip."""
+    """[A, 4] (DYN) or [A, 1] (ONE_D_DYN) action -> (RPM [A, 4], NNLS used [A]) (§6.2).
+
+    No MAX_RPM clipping, as the original.
+    """
     tt = dyn_thrust_torques(a, c)
     b_coeff = jnp.asarray([1 / c.kf, 1 / (c.kf * c.arm), 1 / (c.kf * c.arm), 1 / c.km], a.dtype)
     sq, used = nnls4(DYN_A, tt * b_coeff)

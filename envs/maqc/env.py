@@ -1,0 +1,243 @@
+"""MAQCEnv: the gym-pybullet-drones multi-agent aviaries (MA2CL variant) as pure JAX functions.
+
+``reset(key)`` and ``step(state, action)`` are pure, jit- and vmap-able; every per-agent array
+has a leading agent axis. Task, action layer, physics mode and backend are chosen at
+construction and closed over, so nothing branches on a mode at run time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+from mujoco import mjx
+
+from envs.core import Box, EnvState, Observation, zero_stats
+from envs.maqc import control, dynamics, scene, tasks
+from envs.maqc.constants import CF2X, DRONE, PID, PIDGains
+
+BACKENDS = ("mjx", "jax")
+OBS_TYPES = ("kin",)
+
+
+@dataclasses.dataclass(frozen=True)
+class MAQCConfig:
+    """Construction options of the MAQC env (all static)."""
+
+    task: str = "flock"
+    """'flock' or 'leader_follower'."""
+    num_agents: int = 4
+    """Number of drones (>= 1); agent 0 is the leader."""
+    action: str = "PID"
+    """Action layer: 'RPM', 'DYN', 'PID' or their 'ONE_D_*' forms (spec §6)."""
+    physics: str = "PYB"
+    """'PYB' (what MA2CL runs), 'DYN' (explicit model) or 'PYB_GND_DRAG_DW'."""
+    obs: str = "kin"
+    """Observation type: 'kin' (the 12-dim KIN vector)."""
+    backend: str = "mjx"
+    """'mjx' (contacts resolved by MuJoCo MJX) or 'jax' (free flight only, the spec's integrator)."""
+    drone_collision: str = "sphere"
+    """Drone-drone / drone-landmark proxy: 'sphere', 'cylinder' or 'none' (see scene.py)."""
+    landmarks: bool | None = None
+    """Load the four landmarks; default: only with image observations, as the original."""
+    reset_controller: bool = False
+    """Reset the PID controllers on every reset (the original never does)."""
+    reward_form: str = "code"
+    """'code' (followers compare heights, the default) or 'paper' (eq. 9-12)."""
+    jacobian: str = "auto"
+    """MJX jacobian: 'sparse', 'dense' or 'auto' (sparse on CPU, whose dense path deadlocks)."""
+    solver_iterations: int = 4
+    """MJX Newton iterations for contacts."""
+    ls_iterations: int = 8
+    """MJX line-search iterations."""
+
+
+def _check_choice(name: str, value, allowed) -> None:
+    if value not in allowed:
+        raise ValueError(f"{name}={value!r} is not valid; allowed values: {', '.join(map(repr, allowed))}")
+
+
+def validate(cfg: MAQCConfig) -> None:
+    """Raise ValueError naming the bad option and the allowed values."""
+    _check_choice("task", cfg.task, tasks.TASKS)
+    _check_choice("action", cfg.action, control.ACTION_LAYERS)
+    _check_choice("physics", cfg.physics, dynamics.PHYSICS_MODES)
+    _check_choice("obs", cfg.obs, OBS_TYPES)
+    _check_choice("backend", cfg.backend, BACKENDS)
+    _check_choice("drone_collision", cfg.drone_collision, scene.DRONE_COLLISIONS)
+    _check_choice("reward_form", cfg.reward_form, tasks.REWARD_FORMS)
+    _check_choice("jacobian", cfg.jacobian, ("auto", "sparse", "dense"))
+    if isinstance(cfg.num_agents, bool) or not isinstance(cfg.num_agents, (int, np.integer)):
+        raise ValueError(f"num_agents must be an integer >= 1, got {cfg.num_agents!r}")
+    if cfg.num_agents < 1:
+        raise ValueError(f"num_agents must be >= 1, got {cfg.num_agents}")
+    for name in ("solver_iterations", "ls_iterations"):
+        if int(getattr(cfg, name)) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
+
+
+class MAQCEnv:
+    """Multi-agent quadcopter control: ``flock`` and ``leader_follower``."""
+
+    def __init__(self, cfg: MAQCConfig, drone: CF2X = DRONE, gains: PIDGains = PID):
+        validate(cfg)
+        self.cfg = cfg
+        self.c = drone
+        self.gains = gains
+        self.num_agents = int(cfg.num_agents)
+        self.action_size = control.ACTION_SIZE[cfg.action]
+        self.keep_on_reset = () if cfg.reset_controller else ("ctrl",)
+        self.dtype = jnp.asarray(1.0).dtype  # float32, or float64 under jax_enable_x64
+        self.landmarks = bool(cfg.landmarks) if cfg.landmarks is not None else cfg.obs != "kin"
+        self._uses_mjx = cfg.backend == "mjx"
+        if self._uses_mjx:
+            jac = cfg.jacobian
+            if jac == "auto":
+                jac = "sparse" if jax.default_backend() == "cpu" else "dense"
+            self.mj_model, self.scene_info = scene.build_model(
+                self.num_agents,
+                drone,
+                landmarks=self.landmarks,
+                drone_collision=cfg.drone_collision,
+                jacobian=jac,
+                solver_iterations=cfg.solver_iterations,
+                ls_iterations=cfg.ls_iterations,
+            )
+            self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
+            self._geom_drone = jnp.asarray(self.scene_info.geom_drone)
+        self._init_pos = drone.init_positions(self.num_agents)
+
+    # -- spaces ---------------------------------------------------------------------------------
+    @property
+    def action_space(self) -> Box:
+        """Per-agent action box [A, k]; actions are not clipped (spec §6)."""
+        return Box((self.num_agents, self.action_size), -1.0, 1.0)
+
+    def observation_spec(self):
+        """Shapes and dtypes of the observation, from the reset state (no hand-written shapes)."""
+        return jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs
+
+    # -- reset ----------------------------------------------------------------------------------
+    def reset(self, key: Array) -> EnvState:
+        """The initial state: every episode starts from the same configuration (spec §5)."""
+        dt = self.dtype
+        a = self.num_agents
+        pos = jnp.asarray(self._init_pos, dt)
+        quat = jnp.tile(jnp.asarray([0.0, 0.0, 0.0, 1.0], dt), (a, 1))
+        zeros = jnp.zeros((a, 3), dt)
+        drones = dynamics.initial_drones(pos, quat, zeros, zeros)
+        data = None
+        if self._uses_mjx:
+            data = mjx.make_data(self.mjx_model, impl="jax")
+            qpos, qvel = dynamics.drones_to_qpos_qvel(drones, data.qpos, data.qvel)
+            data = data.replace(qpos=qpos, qvel=qvel)
+        return EnvState(
+            drones=drones,
+            ctrl=control.PIDState.zeros(a, dt),
+            data=data,
+            obs=self._observe(drones),
+            reward=jnp.zeros((a,), dt),
+            agent_reward=jnp.zeros((a,), dt),
+            done=jnp.zeros((), bool),
+            truncated=jnp.zeros((), bool),
+            nonfinite=jnp.zeros((), bool),
+            contact=jnp.zeros((a,), bool),
+            step=jnp.zeros((), jnp.int32),
+            key=key,
+            episode=zero_stats(dt),
+        )
+
+    # -- step -----------------------------------------------------------------------------------
+    def step(self, state: EnvState, action: Array) -> EnvState:
+        """Apply one action [A, k]: action layer once, then 5 physics steps (48 Hz control)."""
+        want = (self.num_agents, self.action_size)
+        if tuple(action.shape) != want:
+            raise ValueError(
+                f"action has shape {tuple(action.shape)}; MAQC {self.cfg.action!r} with "
+                f"num_agents={self.num_agents} expects {want} (agents, action size)"
+            )
+        # Geometry and dynamics at full float32 precision on GPU (mjx-platform.md §8).
+        with jax.default_matmul_precision("highest"):
+            return self._step(state, action.astype(self.dtype))
+
+    def action_to_rpm(self, state: EnvState, action: Array):
+        """The action layer: (new PID state, RPM [A, 4])."""
+        cfg, c = self.cfg, self.c
+        if cfg.action == "RPM":
+            return state.ctrl, control.rpm_action(action, c)
+        if cfg.action == "ONE_D_RPM":
+            return state.ctrl, control.one_d_rpm_action(action, c)
+        if cfg.action in ("DYN", "ONE_D_DYN"):
+            return state.ctrl, control.dyn_action(action, c)[0]
+        d = state.drones
+        if cfg.action == "ONE_D_PID":  # p* = p + 0.1 (0, 0, a0)
+            action = jnp.concatenate([jnp.zeros_like(action), jnp.zeros_like(action), action], -1)
+        dt_c = c.aggr_phy_steps * c.dt
+        ctrl, out = control.pid_control(
+            state.ctrl, d.pos, d.quat, d.vel, d.pos + 0.1 * action, self.gains, c, dt_c
+        )
+        return ctrl, out.rpm
+
+    def physics_step(self, drones, data, rpm: Array):
+        """One 1/240 s physics step with the RPMs held: returns (drones, data, contact [A])."""
+        cfg, c = self.cfg, self.c
+        no_contact = jnp.zeros((self.num_agents,), bool)
+        if cfg.physics == "DYN":
+            drones = dynamics.dyn_step(drones, rpm, c)
+            if data is not None:  # DYN never calls stepSimulation: only the drones move
+                qpos, qvel = dynamics.drones_to_qpos_qvel(drones, data.qpos, data.qvel)
+                data = data.replace(qpos=qpos, qvel=qvel)
+            return drones, data, no_contact
+        if data is None:
+            return dynamics.pyb_step(drones, rpm, c, cfg.physics), None, no_contact
+        data, drones = dynamics.pyb_step_mjx(self.mjx_model, data, drones, rpm, c, cfg.physics)
+        contact = dynamics.contact_flags(self.mjx_model, data, self._geom_drone, self.num_agents)
+        return drones, data, contact
+
+    def _step(self, state: EnvState, action: Array) -> EnvState:
+        c = self.c
+        ctrl, rpm = self.action_to_rpm(state, action)
+
+        def sub(carry, _):
+            drones, data, contact = carry
+            drones, data, hit = self.physics_step(drones, data, rpm)
+            return (drones, data, contact | hit), None
+
+        init = (state.drones, state.data, jnp.zeros((self.num_agents,), bool))
+        (drones, data, contact), _ = jax.lax.scan(sub, init, None, length=c.aggr_phy_steps)
+
+        # A non-finite state is rolled back and ends the episode; it never propagates.
+        leaves = jax.tree.leaves((drones, ctrl))
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+        keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)  # noqa: E731
+        drones = keep(drones, state.drones)
+        ctrl = keep(ctrl, state.ctrl)
+        data = keep(data, state.data) if data is not None else None
+
+        agent_reward = tasks.agent_rewards(self.cfg.task, drones.pos, self.cfg.reward_form)
+        team = jnp.sum(agent_reward)
+        time_up = tasks.is_done(state.step * c.aggr_phy_steps, c)
+        return state.replace(
+            drones=drones,
+            ctrl=ctrl,
+            data=data,
+            obs=self._observe(drones),
+            reward=jnp.broadcast_to(team, (self.num_agents,)),
+            agent_reward=agent_reward,
+            done=time_up | ~finite,
+            truncated=time_up,
+            nonfinite=~finite,
+            contact=contact,
+            step=state.step + 1,
+        )
+
+    def _observe(self, drones) -> Observation:
+        kin = tasks.kin_obs(self.cfg.task, drones.pos, drones.rpy, drones.vel, drones.ang_vel)
+        flat = kin.reshape(-1)
+        return Observation(state=kin, global_state=jnp.broadcast_to(flat, (self.num_agents,) + flat.shape))
+
+

@@ -1,0 +1,66 @@
+"""The two MAQC tasks: rewards, KIN observation, episode end (spec §3, §7.2, §8).
+
+Rewards are per agent, computed from the positions after the env step; the MA2CL wrapper sums
+them and gives the sum to every agent (the team reward).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax import Array
+
+from envs.maqc.constants import CF2X
+
+TASKS = ("flock", "leader_follower")
+REWARD_FORMS = ("code", "paper")
+LEADER_TARGET = {"flock": (0.0, 0.0, 1.0), "leader_follower": (0.0, 0.0, 0.5)}
+
+
+def agent_rewards(task: str, pos: Array, reward_form: str = "code") -> Array:
+    """Per-agent rewards [A] from positions [A, 3].
+
+    ``reward_form="code"`` (default) is what the code computes: followers compare heights z.
+    ``"paper"`` uses the seed paper's eq. 9-12: flock followers compare y with the previous
+    drone, leader-follower followers the full position with the leader's.
+    """
+    target = jnp.asarray(LEADER_TARGET[task], pos.dtype)
+    leader = -jnp.sum((target - pos[0]) ** 2)[None]
+    n = pos.shape[0]
+    if task == "flock":
+        axis = 2 if reward_form == "code" else 1
+        followers = -((pos[:-1, axis] - pos[1:, axis]) ** 2)
+    else:
+        if reward_form == "code":
+            diff = pos[0, 2] - pos[1:, 2]  # (x_i, y_i, z_0) - p_i
+            followers = -(1.0 / n) * diff**2
+        else:
+            followers = -(1.0 / n) * jnp.sum((pos[1:] - pos[0]) ** 2, axis=-1)
+    return jnp.concatenate([leader, followers])
+
+
+def kin_obs(task: str, pos: Array, rpy: Array, vel: Array, ang_vel: Array) -> Array:
+    """The 12-dim KIN observation per drone [A, 12] (spec §7.2, MA2CL variant)."""
+    max_xy, max_z, max_v_xy, max_v_z = 15.0, 5.0, 3.0, 1.0
+    vz_div = 1.0 if task == "flock" else 3.0  # leader_follower keeps upstream's /3
+    n = jnp.sqrt(jnp.sum(ang_vel * ang_vel, axis=-1, keepdims=True))
+    unit_w = jnp.where(n != 0, ang_vel / jnp.where(n != 0, n, 1.0), ang_vel)
+    return jnp.concatenate(
+        [
+            jnp.clip(pos[:, :2], -max_xy, max_xy) / max_xy,
+            jnp.clip(pos[:, 2:3], 0.0, max_z) / max_z,
+            jnp.clip(rpy[:, :2], -jnp.pi, jnp.pi) / jnp.pi,
+            rpy[:, 2:3] / jnp.pi,
+            jnp.clip(vel[:, :2], -max_v_xy, max_v_xy) / max_v_xy,
+            jnp.clip(vel[:, 2:3], -max_v_z, max_v_z) / vz_div,
+            unit_w,
+        ],
+        axis=-1,
+    )
+
+
+def is_done(physics_steps_before: Array, c: CF2X) -> Array:
+    """The code's ``step_counter / SIM_FREQ > EPISODE_LEN_SEC`` on the pre-increment counter.
+
+    Integer form of the same test, so it is exact in any precision: first True on step 242.
+    """
+    return physics_steps_before > c.episode_len_sec * c.sim_freq
