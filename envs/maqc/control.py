@@ -89,6 +89,11 @@ def nnls4(a_mat: np.ndarray, b: Array) -> tuple[Array, Array]:
     cost = jnp.where(feasible, cost, jnp.inf)
     best = jnp.argmin(cost, axis=-1)
     x_nn = jnp.maximum(jnp.take_along_axis(x, best[..., None, None], axis=-2)[..., 0, :], 0.0)
+    # A constrained solution often has components that are exactly zero in exact arithmetic but
+    # come out as rounding noise (~eps * max|x|); sqrt() would turn that noise into RPMs
+    # (float32: 1e-8 relative -> ~1 RPM). Components below the dtype's resolution are zero.
+    eps = jnp.finfo(dtype).eps
+    x_nn = jnp.where(x_nn < 8 * eps * jnp.max(x_nn, axis=-1, keepdims=True), 0.0, x_nn)
     return jnp.where(used[..., None], x_nn, x_free), used
 
 

@@ -5,10 +5,9 @@ Spec ``shared/spec/maqc.md`` §4. Two integrators of the same physics:
 * ``pyb_step`` is §4.1 (and §4.3's add-ons) in plain JAX: stale force frame, Bullet damping,
   semi-implicit Euler, exponential-map rotation. It is the test oracle and the ``backend="jax"``
   fallback (free flight, no contacts).
-* ``pyb_step_mjx`` feeds the same forces to MuJoCo MJX through ``xfrc_applied`` and lets
-  ``mjx.step`` integrate, so that contacts with the ground, other drones and landmarks are
-  resolved by MJX. MuJoCo's Euler integrator is semi-implicit and rotates by the exponential map
-  of the body angular velocity, which is the same update as Bullet's (see ``docs/physics.md``).
+* ``pyb_step_mjx`` feeds the same forces to MuJoCo MJX through ``xfrc_applied``; MJX detects
+  contacts with the ground, other drones and landmarks and solves for the constraint forces,
+  which the drones' own integrator then adds (see ``docs/physics.md``).
 
 All per-drone arrays have a leading agent axis ``[A, ...]``.
 """
@@ -149,8 +148,19 @@ def _exp_map_rotate(q: Array, w: Array, dt: float) -> Array:
     return rot.normalize(rot.quat_mul(dq, q))
 
 
-def pyb_step(s: DroneState, rpm: Array, c: CF2X, mode: str = "PYB") -> DroneState:
-    """One physics step of the PyBullet-equivalent model (spec §4.1, §4.3), no contacts."""
+def pyb_step(
+    s: DroneState,
+    rpm: Array,
+    c: CF2X,
+    mode: str = "PYB",
+    contact_force: Array | None = None,
+    contact_torque_b: Array | None = None,
+) -> DroneState:
+    """One physics step of the PyBullet-equivalent model (spec §4.1, §4.3).
+
+    ``contact_force`` (world) and ``contact_torque_b`` (body frame) [A, 3] are generalised
+    constraint forces from MJX; without them this is free flight.
+    """
     dt, d = c.dt, c.pyb_damping
     force, torque = pyb_wrench(s, rpm, c, mode)
     force = force + jnp.asarray([0.0, 0.0, -c.g * c.m], rpm.dtype)
@@ -158,6 +168,9 @@ def pyb_step(s: DroneState, rpm: Array, c: CF2X, mode: str = "PYB") -> DroneStat
     acc = force / c.m + _damping(s.vel, d)
     w_b = rot.mat_t_vec(r, s.ang_vel)
     w_dot_b = _body_ang_acc(w_b, rot.mat_t_vec(r, torque), c) + _damping(w_b, d)
+    if contact_force is not None:
+        acc = acc + contact_force / c.m
+        w_dot_b = w_dot_b + contact_torque_b / jnp.asarray(c.j_diag, rpm.dtype)
     vel = s.vel + dt * acc
     ang_vel = s.ang_vel + dt * rot.mat_vec(r, w_dot_b)
     pos = s.pos + dt * vel
@@ -215,9 +228,15 @@ def drones_to_qpos_qvel(s: DroneState, qpos: Array, qvel: Array) -> tuple[Array,
 def pyb_step_mjx(
     model: mjx.Model, data: mjx.Data, s: DroneState, rpm: Array, c: CF2X, mode: str = "PYB"
 ) -> tuple[mjx.Data, DroneState]:
-    """One physics step through ``mjx.step``: our forces in, MJX integrates and resolves contacts.
+    """One physics step with contacts resolved by MJX (spec §12: our integrator feeding MJX).
 
-    ``s`` must mirror ``data`` (positions, velocities); drones are bodies 1..A.
+    ``mjx.forward`` detects contacts and solves for the constraint forces given our applied
+    wrench (motor forces in the stale frame, Bullet damping); ``mjx.euler`` advances the
+    landmarks. The drones advance by the spec's own integrator (``pyb_step``) with MJX's
+    generalised constraint forces added. In free flight this is exactly §4.1; letting MuJoCo
+    integrate the drones too would cost float32 accuracy (its subtree-COM arithmetic couples
+    force into torque at 1 ulp of the position, about 1e-5 rad/s per step for J = 1.4e-5).
+    ``s`` must mirror ``data``; drones are bodies 1..A, their dofs come first.
     """
     a = s.pos.shape[0]
     force, torque = pyb_wrench(s, rpm, c, mode)
@@ -228,20 +247,12 @@ def pyb_step_mjx(
     j = jnp.asarray(c.j_diag, rpm.dtype)
     torque = torque + rot.mat_vec(r, j * _damping(w_b, c.pyb_damping))
     xfrc = data.xfrc_applied.at[1 : a + 1].set(jnp.concatenate([force, torque], axis=-1))
-    data = mjx.step(model, data.replace(xfrc_applied=xfrc))
-    qpos = data.qpos[: 7 * a].reshape(a, 7)
-    qvel = data.qvel[: 6 * a].reshape(a, 6)
-    quat = rot.wxyz_to_xyzw(qpos[:, 3:])
-    r_new = rot.quat_to_mat(quat)
-    s = s.replace(
-        pos=qpos[:, :3],
-        quat=quat,
-        vel=qvel[:, :3],
-        ang_vel=rot.mat_vec(r_new, qvel[:, 3:]),
-        quat_prev=s.quat,
-        last_rpm=rpm,
-    )
-    return data, s
+    data = mjx.forward(model, data.replace(xfrc_applied=xfrc))
+    qfrc_c = data.qfrc_constraint[: 6 * a].reshape(a, 6)  # free joint: world force, body torque
+    data = mjx.euler(model, data)
+    s = pyb_step(s, rpm, c, mode, contact_force=qfrc_c[:, :3], contact_torque_b=qfrc_c[:, 3:])
+    qpos, qvel = drones_to_qpos_qvel(s, data.qpos, data.qvel)
+    return data.replace(qpos=qpos, qvel=qvel), s
 
 
 def contact_flags(model: mjx.Model, data: mjx.Data, geom_drone: Array, num_agents: int) -> Array:

@@ -205,7 +205,8 @@ def check_physics(path: str, x64: bool, backend: str) -> list[Row]:
             errs["ang"] = max(errs["ang"], _max_abs(ours_ang[sl], f[ang_key][ci, sl]))
             # One physics step from each recorded state (teacher forcing), PYB modes.
             if mode != "DYN" and t_end > 2:
-                t = np.arange(1, t_end)
+                # all t at once (a fixed shape, one compile), judged where t < t_end
+                t = np.arange(1, n_steps)
                 q = f[f"{mode}_quat"][ci]
                 qprev = np.where((t - 2 >= 0)[:, None, None], q[np.maximum(t - 2, 0)], f["quat0"][ci][None])
                 s = _drone_state(
@@ -214,11 +215,12 @@ def check_physics(path: str, x64: bool, backend: str) -> list[Row]:
                 )
                 with jax.default_matmul_precision("highest"):
                     nxt = single(s, jnp.asarray(rpm[t], s.pos.dtype))
+                k = t_end - 1
                 one_step = max(
                     one_step,
-                    _rel_err(nxt.pos, f[f"{mode}_pos"][ci, t]),
-                    _rel_err(nxt.vel, f[f"{mode}_vel"][ci, t]),
-                    _rel_err(nxt.ang_vel, f[f"{mode}_ang_vel"][ci, t]),
+                    _rel_err(np.asarray(nxt.pos)[:k], f[f"{mode}_pos"][ci, 1:t_end]),
+                    _rel_err(np.asarray(nxt.vel)[:k], f[f"{mode}_vel"][ci, 1:t_end]),
+                    _rel_err(np.asarray(nxt.ang_vel)[:k], f[f"{mode}_ang_vel"][ci, 1:t_end]),
                 )
         tag = f"{name} {mode} open loop ({n_cases} cases, {compared} steps until contact)"
         lin = _tol(x64, 1e-9, 1e-4)
@@ -378,7 +380,8 @@ def check_closed_loop(path: str, x64: bool, backend: str) -> list[Row]:
     n_cases, n_steps, n = f["actions"].shape[:3]
     dt = jnp.asarray(1.0).dtype
     st_tol, rpm_tol = _tol(x64, 1e-10, 1e-5), _tol(x64, 1e-6, 0.5)
-    errs = {"pos": 0.0, "vel": 0.0, "quat": 0.0, "ang": 0.0, "rpm": 0.0, "ctrl": 0.0, "obs": 0.0, "rew": 0.0, "free": 0.0}
+    errs = {"pos": 0.0, "vel": 0.0, "quat": 0.0, "ang": 0.0, "rpm": 0.0, "ctrl": 0.0, "obs": 0.0, "rew": 0.0, "free": 0.0, "obs_w": 0.0}
+    n_w = 0
     done_mis = 0
     ep2_rpm = ep2_pos = ep2_fresh = ep2_fresh_pos = 0.0
     forced = 0
@@ -418,7 +421,13 @@ def check_closed_loop(path: str, x64: bool, backend: str) -> list[Row]:
             errs["ang"] = max(errs["ang"], _max_abs(nxt.drones.ang_vel, f["ang_vel"][ci, sl]))
             errs["quat"] = max(errs["quat"], _quat_err(nxt.drones.quat, f["quat"][ci, sl]))
             errs["rpm"] = max(errs["rpm"], _max_abs(rpm, f["rpm"][ci, t]))
-            errs["obs"] = max(errs["obs"], _max_abs(nxt.obs.state, f["obs_kin"][ci, sl]))
+            obs, ref = np.asarray(nxt.obs.state), f["obs_kin"][ci, sl]
+            errs["obs"] = max(errs["obs"], _max_abs(obs[..., :9], ref[..., :9]))
+            # omega/|omega| is ill-conditioned near hover (|omega| ~ 1e-6): judge it where
+            # |omega| > 0.1 rad/s, so a 1e-5 rad/s error moves it by at most 1e-4.
+            w = np.linalg.norm(f["ang_vel"][ci, sl], axis=-1) > 0.1
+            errs["obs_w"] = max(errs["obs_w"], _max_abs(obs[..., 9:][w], ref[..., 9:][w]))
+            n_w += int(w.sum())
             errs["rew"] = max(errs["rew"], _rel_err(nxt.agent_reward, f["reward"][ci, t]),
                               _rel_err(nxt.reward[:, 0], f["reward_sum"][ci, t]))
             if layer == "PID":
@@ -466,7 +475,8 @@ def check_closed_loop(path: str, x64: bool, backend: str) -> list[Row]:
         Row(f"{tag}: ang_vel", errs["ang"], st_tol),
         Row(f"{tag}: quat", errs["quat"], st_tol),
         Row(f"{tag}: action layer rpm [RPM]", errs["rpm"], rpm_tol),
-        Row(f"{tag}: KIN obs", errs["obs"], st_tol),
+        Row(f"{tag}: KIN obs [0:9]", errs["obs"], st_tol),
+        Row(f"{tag}: KIN obs omega/|omega| ({n_w} drone-steps with |omega| > 0.1)", errs["obs_w"], _tol(x64, 1e-9, 1e-4)),
         Row(f"{tag}: rewards (relative)", errs["rew"], _tol(x64, 1e-12, 1e-5)),
         Row(f"{name} done flags ({n_cases} x {n_steps} steps, mismatches)", float(done_mis), 0),
     ]

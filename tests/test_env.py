@@ -1,0 +1,196 @@
+"""MAQC env: API, bad input, jit/vmap over every task x layer x size, contacts, closed forms."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs.maqc.constants import DRONE
+
+KEY = jax.random.PRNGKey(0)
+
+
+# -- bad input -------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "kwargs, words",
+    [
+        (dict(task="hover"), ["task='hover'", "flock", "leader_follower"]),
+        (dict(task="flock", action="VEL"), ["action='VEL'", "PID", "DYN", "RPM"]),
+        (dict(task="flock", num_agents=0), ["num_agents", ">= 1"]),
+        (dict(task="flock", num_agents=2.5), ["num_agents", "integer"]),
+        (dict(task="flock", physics="PYB_GND"), ["physics='PYB_GND'", "PYB_GND_DRAG_DW"]),
+        (dict(task="flock", backend="warp"), ["backend='warp'", "mjx"]),
+        (dict(task="flock", obs="rgb"), ["obs='rgb'", "kin"]),
+        (dict(task="flock", colour="red"), ["unknown option", "colour", "drone_collision"]),
+    ],
+)
+def test_bad_construction_names_the_problem(kwargs, words):
+    with pytest.raises(ValueError) as e:
+        envs.make(**kwargs)
+    for w in words:
+        assert w in str(e.value)
+
+
+def test_wrong_action_shape_is_caught_at_trace_time():
+    env = envs.make("flock", 3, "PID", backend="jax")
+    s = env.reset(KEY)
+    with pytest.raises(ValueError, match=r"action has shape \(3, 4\).*expects \(3, 3\)"):
+        jax.jit(env.step)(s, jnp.zeros((3, 4)))
+
+
+# -- every task x action layer x size compiles, vmaps and stays finite --------------------------------
+def _rollout(env, num_envs, steps, scale, key):
+    reset = jax.vmap(env.reset)
+    step = jax.vmap(env.step)
+
+    @jax.jit
+    def run(key):
+        k0, k1 = jax.random.split(key)
+        s = reset(jax.random.split(k0, num_envs))
+
+        def body(s, k):
+            a = scale * jax.random.uniform(k, (num_envs, env.num_agents, env.action_size), minval=-1, maxval=1)
+            s = step(s, a)
+            return s, (s.drones.pos, s.reward, s.done, s.nonfinite, s.contact)
+
+        return jax.lax.scan(body, s, jax.random.split(k1, steps))
+
+    return run(key)
+
+
+@pytest.mark.parametrize("task", ["flock", "leader_follower"])
+@pytest.mark.parametrize("action", ["PID", "DYN", "RPM"])
+@pytest.mark.parametrize("n", [1, 4, pytest.param(7, marks=pytest.mark.slow), pytest.param(16, marks=pytest.mark.slow)])
+def test_jit_vmap_all_combinations(task, action, n):
+    env = envs.make(task, n, action)
+    s0 = jax.jit(env.reset)(KEY)
+    assert s0.obs.state.shape == (n, 12) and s0.obs.global_state.shape == (n, 12 * n)
+    assert s0.drones.pos.dtype == jnp.float32
+    np.testing.assert_allclose(s0.drones.pos, DRONE.init_positions(n), atol=1e-7)
+    final, (pos, rew, done, nonfinite, contact) = _rollout(envs.AutoReset(env), 2, 40, 1.0, KEY)
+    assert pos.shape == (40, 2, n, 3)
+    assert np.isfinite(np.asarray(pos)).all() and np.isfinite(np.asarray(rew)).all()
+    assert not np.asarray(nonfinite).any() and not np.asarray(done).any()
+    # the team reward is given to every agent
+    np.testing.assert_array_equal(np.asarray(rew).min(-1), np.asarray(rew).max(-1))
+
+
+def test_random_actions_hit_the_ground_and_rest_on_it():
+    """Contacts are resolved: with random RPM actions drones reach the ground within a fraction of
+    a second (the original: 7-55 control steps) and then do not sink through it."""
+    env = envs.make("flock", 4, "RPM")
+    _, (pos, _, _, _, contact) = _rollout(env, 4, 144, 1.0, KEY)  # 3 s
+    contact = np.asarray(contact)
+    first = contact.any(-1).argmax(0)  # per env, first control step with a contact
+    assert (contact.any(axis=(0, 2))).all(), "every env has a contact"
+    assert (first < 60).all(), first
+    # The drone's cylinder is 0.025 m tall: its centre never goes far below 0.0125 m.
+    assert np.asarray(pos)[..., 2].min() > 0.0125 - 0.01
+
+
+def test_drone_at_rest_on_the_ground_stays_there():
+    env = envs.make("flock", 2, "RPM")
+    a = jnp.full((2, 4), -20.0)  # rpm = 0: motors off
+    s = env.reset(KEY)
+    step = jax.jit(env.step)
+    for _ in range(96):  # 2 s
+        s = step(s, a)
+    z = np.asarray(s.drones.pos[:, 2])
+    np.testing.assert_allclose(z, DRONE.collision_h / 2, atol=2e-3)
+    assert np.abs(np.asarray(s.drones.vel)).max() < 1e-2
+    assert np.asarray(s.contact).all()
+
+
+def test_free_fall_dyn_closed_form():
+    """DYN physics, motors off: semi-implicit Euler gives z_n = z0 - g dt^2 n (n + 1) / 2."""
+    env = envs.make("flock", 3, "RPM", physics="DYN")
+    s = env.reset(KEY)
+    a = jnp.full((3, 4), -20.0)
+    step = jax.jit(env.step)
+    for t in range(1, 4):
+        s = step(s, a)
+        n = 5 * t
+        z = DRONE.init_z - DRONE.g * DRONE.dt**2 * n * (n + 1) / 2
+        np.testing.assert_allclose(s.drones.pos[:, 2], z, rtol=1e-6)
+        np.testing.assert_allclose(s.drones.ang_vel, -1.0)  # DYN's dummy angular velocity
+
+
+def test_hover_rpm_holds_altitude_in_free_flight():
+    """PYB physics at exactly HOVER_RPM: thrust equals weight, damping is zero at rest."""
+    env = envs.make("leader_follower", 2, "RPM", backend="jax")
+    s = env.reset(KEY)
+    step = jax.jit(env.step)
+    for _ in range(48):
+        s = step(s, jnp.zeros((2, 4)))
+    np.testing.assert_allclose(s.drones.pos, DRONE.init_positions(2), atol=2e-5)
+
+
+def test_mjx_and_jax_backends_agree_in_free_flight():
+    # Open-loop RPMs (the closed PID loop is chaotic and would amplify float32 rounding).
+    a = jnp.asarray(np.random.default_rng(0).uniform(-0.3, 0.3, (30, 4, 4)), jnp.float32)
+    out = {}
+    for backend in ("mjx", "jax"):
+        env = envs.make("flock", 4, "RPM", backend=backend)
+        s = env.reset(KEY)
+        step = jax.jit(env.step)
+        for t in range(30):
+            s = step(s, a[t])
+        assert not np.asarray(s.contact).any()
+        out[backend] = np.asarray(s.drones.pos)
+    np.testing.assert_allclose(out["mjx"], out["jax"], atol=1e-5)
+
+
+def test_autoreset_episode_of_242_steps_and_controller_carry_over():
+    for reset_controller in (False, True):
+        env = envs.make("flock", 2, "PID", backend="jax", auto_reset=True, reset_controller=reset_controller)
+        s = env.reset(KEY)
+        step = jax.jit(env.step)
+        total = 0.0
+        a = jnp.full((2, 3), 0.5)
+        for t in range(1, 243):
+            s = step(s, a)
+            total += float(s.reward[0])
+            assert bool(s.done) == (t == 242), t
+        assert int(s.step) == 0 and int(s.episode.finished) == 1 and int(s.episode.last_length) == 242
+        np.testing.assert_allclose(float(s.episode.last_ret), total, rtol=1e-5)
+        np.testing.assert_allclose(s.drones.pos, DRONE.init_positions(2), atol=1e-7)
+        ctrl_zero = not np.asarray(s.ctrl.integral_pos_e).any()
+        assert ctrl_zero == reset_controller
+
+
+def test_non_finite_state_is_rolled_back_and_ends_the_episode():
+    env = envs.make("flock", 2, "RPM")
+    s = env.reset(KEY)
+    s1 = jax.jit(env.step)(s, jnp.full((2, 4), jnp.nan))
+    assert bool(s1.nonfinite) and bool(s1.done)
+    np.testing.assert_array_equal(s1.drones.pos, s.drones.pos)
+    assert np.isfinite(np.asarray(s1.obs.state)).all() and np.isfinite(np.asarray(s1.reward)).all()
+
+
+def test_float64_when_x64_is_enabled():
+    jax.config.update("jax_enable_x64", True)
+    try:
+        env = envs.make("flock", 2, "DYN", backend="jax")
+        s = jax.jit(env.step)(env.reset(KEY), jnp.zeros((2, 4)))
+        assert s.drones.pos.dtype == jnp.float64 and s.reward.dtype == jnp.float64
+    finally:
+        jax.config.update("jax_enable_x64", False)
+
+
+def test_paper_reward_form_option():
+    from envs.maqc import tasks
+
+    pos = jnp.asarray([[0.0, 0.0, 1.0], [0.1, 0.3, 0.5], [0.2, 0.1, 0.9]])
+    r = np.asarray(tasks.agent_rewards("flock", pos, "paper"))
+    np.testing.assert_allclose(r, [0.0, -(0.3 - 0.0) ** 2, -(0.1 - 0.3) ** 2], atol=1e-7)
+    r = np.asarray(tasks.agent_rewards("leader_follower", pos, "paper"))
+    np.testing.assert_allclose(r[1], -(1 / 3) * (0.1**2 + 0.3**2 + 0.5**2), atol=1e-7)
+
+
+@pytest.mark.slow
+def test_1e5_random_steps_no_nan():
+    env = envs.AutoReset(envs.make("flock", 4, "RPM"))
+    final, (pos, rew, done, nonfinite, _) = _rollout(env, 64, 1563, 3.0, jax.random.PRNGKey(3))
+    assert np.isfinite(np.asarray(pos)).all() and np.isfinite(np.asarray(rew)).all()
+    assert int(final.episode.finished.sum()) >= 64 * 6

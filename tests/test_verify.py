@@ -1,0 +1,84 @@
+"""The fidelity tool on the public fixtures, and on altered copies (it must be able to fail)."""
+
+import pathlib
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _verify(directory, *extra):
+    cmd = [sys.executable, "-m", "envs.maqc.verify", str(directory), *extra]
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=3000)
+
+
+def test_verify_public_fixtures_float32(fixtures_dir):
+    r = _verify(fixtures_dir)
+    print(r.stdout[-6000:], r.stderr[-3000:])
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert " 0 failed" in r.stdout
+    assert "FAIL" not in r.stdout
+
+
+@pytest.mark.slow
+def test_verify_public_fixtures_float64(fixtures_dir):
+    r = _verify(fixtures_dir, "--x64")
+    print(r.stdout[-6000:], r.stderr[-3000:])
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_verify_fails_on_corrupted_fixture(fixtures_dir, tmp_path):
+    f = dict(np.load(fixtures_dir / "pid_cases.npz"))
+    f["rpm"] = f["rpm"] + 1.0  # 1 RPM off: over the 0.1 RPM float32 tolerance
+    np.savez(tmp_path / "pid_cases.npz", **f)
+    r = _verify(tmp_path)
+    assert r.returncode == 1, r.stdout
+    assert "FAIL" in r.stdout and "pid_cases (200 calls): rpm" in r.stdout
+
+
+def test_verify_takes_sizes_from_the_files(fixtures_dir, tmp_path):
+    """Other swarm sizes and case counts: a rewards file for N=5 made by an independent NumPy
+    transcription of the code's rewards, and a 2-case cut of the single-drone physics."""
+    rng = np.random.default_rng(7)
+    pos = rng.uniform([-2, -2, 0], [2, 2, 2], size=(30, 5, 3))
+    flock = np.empty((30, 5))
+    lf = np.empty((30, 5))
+    for k in range(30):
+        p = pos[k]
+        flock[k, 0] = -np.linalg.norm(np.array([0, 0, 1]) - p[0]) ** 2
+        lf[k, 0] = -np.linalg.norm(np.array([0, 0, 0.5]) - p[0]) ** 2
+        for i in range(1, 5):
+            flock[k, i] = -((p[i - 1, 2] - p[i, 2]) ** 2)
+            lf[k, i] = -(1 / 5) * np.linalg.norm(np.array([p[i, 0], p[i, 1], p[0, 2]]) - p[i]) ** 2
+    np.savez(tmp_path / "rewards.npz", N5_pos=pos, N5_flock_reward=flock, N5_flock_reward_sum=flock.sum(1),
+             N5_leader_follower_reward=lf, N5_leader_follower_reward_sum=lf.sum(1))
+    ph = dict(np.load(fixtures_dir / "physics_single.npz"))
+    keep = {k: (v[[0, 4]] if v.ndim and v.shape[0] == 6 else v) for k, v in ph.items()}
+    keep["rpm"] = keep["rpm"][:, :100]
+    for k in list(keep):
+        if k.startswith(("DYN_", "PYB_")):
+            keep[k] = keep[k][:, :100]
+    np.savez(tmp_path / "physics_cut.npz", **keep)
+    r = _verify(tmp_path)
+    print(r.stdout)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "rewards N=5 flock" in r.stdout
+    assert "physics_cut.npz PYB open loop (2 cases" in r.stdout
+    # and the same folder with one reward off fails
+    flock[3, 2] += 1e-3
+    np.savez(tmp_path / "rewards.npz", N5_pos=pos, N5_flock_reward=flock, N5_flock_reward_sum=flock.sum(1))
+    shutil.rmtree(tmp_path / "physics_cut.npz", ignore_errors=True)
+    (tmp_path / "physics_cut.npz").unlink()
+    r = _verify(tmp_path)
+    assert r.returncode == 1 and "FAIL" in r.stdout
+
+
+def test_verify_empty_dir_is_an_error(tmp_path):
+    r = _verify(tmp_path)
+    assert r.returncode == 2 and "no fixture files" in r.stderr
+    r = _verify(tmp_path / "missing")
+    assert r.returncode == 2 and "not a directory" in r.stderr
