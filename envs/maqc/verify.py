@@ -396,49 +396,46 @@ def check_closed_loop(path: str, x64: bool, backend: str) -> list[Row]:
         env, vstep, step, to_rpm = envs_by_task[task]
         contact = f["contact"][ci]
         t_end = _first(contact, n_steps)  # steps 0..t_end-1 are contact-free
-        t = np.arange(t_end)
+        # Every recorded step at once (one compile per task); judged where t < t_end.
+        t = np.arange(n_steps)
+        lag = np.where((t >= 1)[:, None, None], f["lag_quat"][ci][np.maximum(t - 1, 0)], f["quat"][ci, t])
+        ctrl9 = np.where((t >= 1)[:, None, None], f["ctrl_state"][ci][np.maximum(t - 1, 0)], 0.0)
+        last_rpm = np.where((t >= 1)[:, None, None], f["rpm"][ci][np.maximum(t - 1, 0)], 0.0)
+        drones = _drone_state(f["pos"][ci, t], f["quat"][ci, t], f["vel"][ci, t], f["ang_vel"][ci, t], lag, last_rpm)
+        base = env.reset(jax.random.PRNGKey(0))
+        states = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_steps,) + x.shape), base)
+        ctrl = control.PIDState(*(jnp.asarray(ctrl9[..., 3 * i:3 * i + 3], dt) for i in range(3)))
+        data = states.data
+        if data is not None:
+            qpos, qvel = jax.vmap(dynamics.drones_to_qpos_qvel)(drones, data.qpos, data.qvel)
+            data = data.replace(qpos=qpos, qvel=qvel)
+        states = states.replace(drones=drones, ctrl=ctrl, data=data, step=jnp.asarray(t, jnp.int32))
+        acts = jnp.asarray(f["actions"][ci, t], dt)
+        with jax.default_matmul_precision("highest"):
+            rpm = np.asarray(jax.vmap(to_rpm)(states, acts))[:t_end]
+            nxt = jax.tree.map(np.asarray, vstep(states, acts))
+        done_mis += int(np.sum(nxt.done != f["done"][ci]))
+        cut = lambda x: x[:t_end]  # noqa: E731
+        forced += t_end
+        sl = t[:t_end] + 1
         if t_end:
-            lag = np.where((t >= 1)[:, None, None], f["lag_quat"][ci][np.maximum(t - 1, 0)], f["quat"][ci, t])
-            ctrl9 = np.where((t >= 1)[:, None, None], f["ctrl_state"][ci][np.maximum(t - 1, 0)], 0.0)
-            last_rpm = np.where((t >= 1)[:, None, None], f["rpm"][ci][np.maximum(t - 1, 0)], 0.0)
-            drones = _drone_state(f["pos"][ci, t], f["quat"][ci, t], f["vel"][ci, t], f["ang_vel"][ci, t], lag, last_rpm)
-            base = env.reset(jax.random.PRNGKey(0))
-            states = jax.tree.map(lambda x: jnp.broadcast_to(x, (t_end,) + x.shape), base)
-            ctrl = control.PIDState(*(jnp.asarray(ctrl9[..., 3 * i:3 * i + 3], dt) for i in range(3)))
-            data = states.data
-            if data is not None:
-                qpos, qvel = jax.vmap(dynamics.drones_to_qpos_qvel)(drones, data.qpos, data.qvel)
-                data = data.replace(qpos=qpos, qvel=qvel)
-            states = states.replace(drones=drones, ctrl=ctrl, data=data, step=jnp.asarray(t, jnp.int32))
-            acts = jnp.asarray(f["actions"][ci, t], dt)
-            with jax.default_matmul_precision("highest"):
-                rpm = jax.vmap(to_rpm)(states, acts)
-                nxt = vstep(states, acts)
-            forced += t_end
-            sl = t + 1
-            errs["pos"] = max(errs["pos"], _max_abs(nxt.drones.pos, f["pos"][ci, sl]))
-            errs["vel"] = max(errs["vel"], _max_abs(nxt.drones.vel, f["vel"][ci, sl]))
-            errs["ang"] = max(errs["ang"], _max_abs(nxt.drones.ang_vel, f["ang_vel"][ci, sl]))
-            errs["quat"] = max(errs["quat"], _quat_err(nxt.drones.quat, f["quat"][ci, sl]))
-            errs["rpm"] = max(errs["rpm"], _max_abs(rpm, f["rpm"][ci, t]))
-            obs, ref = np.asarray(nxt.obs.state), f["obs_kin"][ci, sl]
+            errs["pos"] = max(errs["pos"], _max_abs(cut(nxt.drones.pos), f["pos"][ci, sl]))
+            errs["vel"] = max(errs["vel"], _max_abs(cut(nxt.drones.vel), f["vel"][ci, sl]))
+            errs["ang"] = max(errs["ang"], _max_abs(cut(nxt.drones.ang_vel), f["ang_vel"][ci, sl]))
+            errs["quat"] = max(errs["quat"], _quat_err(cut(nxt.drones.quat), f["quat"][ci, sl]))
+            errs["rpm"] = max(errs["rpm"], _max_abs(rpm, f["rpm"][ci, :t_end]))
+            obs, ref = cut(nxt.obs.state), f["obs_kin"][ci, sl]
             errs["obs"] = max(errs["obs"], _max_abs(obs[..., :9], ref[..., :9]))
             # omega/|omega| is ill-conditioned near hover (|omega| ~ 1e-6): judge it where
             # |omega| > 0.1 rad/s, so a 1e-5 rad/s error moves it by at most 1e-4.
             w = np.linalg.norm(f["ang_vel"][ci, sl], axis=-1) > 0.1
             errs["obs_w"] = max(errs["obs_w"], _max_abs(obs[..., 9:][w], ref[..., 9:][w]))
             n_w += int(w.sum())
-            errs["rew"] = max(errs["rew"], _rel_err(nxt.agent_reward, f["reward"][ci, t]),
-                              _rel_err(nxt.reward[:, 0], f["reward_sum"][ci, t]))
+            errs["rew"] = max(errs["rew"], _rel_err(cut(nxt.agent_reward), f["reward"][ci, :t_end]),
+                              _rel_err(cut(nxt.reward)[:, 0], f["reward_sum"][ci, :t_end]))
             if layer == "PID":
                 c9 = np.concatenate([nxt.ctrl.last_rpy, nxt.ctrl.integral_pos_e, nxt.ctrl.integral_rpy_e], -1)
-                errs["ctrl"] = max(errs["ctrl"], _max_abs(c9, f["ctrl_state"][ci, t]))
-        # Done flags over the whole episode from the env's own counter.
-        base = env.reset(jax.random.PRNGKey(0))
-        steps = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_steps,) + x.shape), base).replace(step=jnp.arange(n_steps, dtype=jnp.int32))
-        acts = jnp.zeros((n_steps, n, env.action_size), dt)
-        done = np.asarray(vstep(steps, acts).done)
-        done_mis += int(np.sum(done != f["done"][ci]))
+                errs["ctrl"] = max(errs["ctrl"], _max_abs(cut(c9), f["ctrl_state"][ci, :t_end]))
         # Free-running from reset (DYN/RPM only; PID is chaotic), until the first contact.
         if layer != "PID":
             s = env.reset(jax.random.PRNGKey(0))
