@@ -194,3 +194,19 @@ def test_1e5_random_steps_no_nan():
     final, (pos, rew, done, nonfinite, _) = _rollout(env, 64, 1563, 3.0, jax.random.PRNGKey(3))
     assert np.isfinite(np.asarray(pos)).all() and np.isfinite(np.asarray(rew)).all()
     assert int(final.episode.finished.sum()) >= 64 * 6
+
+
+def test_landmarks_fall_onto_the_ground():
+    """With landmarks (loaded for image observations) they drop from z = 0.1 and come to rest."""
+    env = envs.make("flock", 2, "PID", landmarks=True)
+    s = env.reset(KEY)
+    pos0, quat0 = env.landmark_poses(s)
+    np.testing.assert_allclose(pos0, [[1, 0, 0.1], [0, 1, 0.1], [-1, 0, 0.1], [0, -1, 0.1]], atol=1e-6)
+    step = jax.jit(env.step)
+    for _ in range(24):  # 0.5 s
+        s = step(s, jnp.zeros((2, 3)))
+    pos, quat = env.landmark_poses(s)
+    # sphere r 0.03 and cube half-size 0.025 rest on the plane (the fixtures: 0.02999, 0.02499)
+    np.testing.assert_allclose(pos[:2, 2], [0.03, 0.025], atol=2e-3)
+    np.testing.assert_allclose(pos[:, :2], pos0[:, :2], atol=1e-3)
+    assert np.isfinite(np.asarray(quat)).all()

@@ -17,7 +17,7 @@ from jax import Array
 from mujoco import mjx
 
 from envs.core import Box, EnvState, Observation, zero_stats
-from envs.maqc import control, dynamics, scene, tasks
+from envs.maqc import control, dynamics, rotation as rot, scene, tasks
 from envs.maqc.constants import CF2X, DRONE, PID, PIDGains
 
 BACKENDS = ("mjx", "jax")
@@ -234,6 +234,18 @@ class MAQCEnv:
             contact=contact,
             step=state.step + 1,
         )
+
+    def landmark_poses(self, state: EnvState) -> tuple[Array, Array]:
+        """Landmark body poses for the camera: positions [L, 3] and quaternions (x, y, z, w) [L, 4].
+
+        Body origins are the spawn points moved with the body; ``scene_info.landmark_com_offset``
+        gives each centre of mass in the body frame. L = 0 without landmarks.
+        """
+        n_l = self.scene_info.num_landmarks if self._uses_mjx else 0
+        if n_l == 0:
+            return jnp.zeros((0, 3), self.dtype), jnp.zeros((0, 4), self.dtype)
+        q = state.data.qpos[7 * self.num_agents : 7 * (self.num_agents + n_l)].reshape(n_l, 7)
+        return q[:, :3], rot.wxyz_to_xyzw(q[:, 3:])
 
     def _observe(self, drones) -> Observation:
         kin = tasks.kin_obs(self.cfg.task, drones.pos, drones.rpy, drones.vel, drones.ang_vel)

@@ -49,9 +49,13 @@ def _quat_err(q, ref) -> float:
     return float(np.max(np.minimum(np.abs(q - ref).max(-1), np.abs(q + ref).max(-1))))
 
 
-def _rel_err(a, b) -> float:
-    b = np.asarray(b, np.float64)
-    return _max_abs(a, b) / max(float(np.max(np.abs(b))) if b.size else 0.0, 1e-3)
+def _rel_err(a, b, floor: float = 1.0) -> float:
+    """max |a - b| / max(|b|, floor), element-wise: relative for large values, absolute (in the
+    quantity's SI unit) below ``floor``, so it does not depend on what else is in the array."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if not b.size:
+        return 0.0
+    return float(np.max(np.abs(a - b) / np.maximum(np.abs(b), floor)))
 
 
 def _angle_err(a, b) -> float:
@@ -97,7 +101,7 @@ def check_constants(path: str, x64: bool) -> list[Row]:
     worst, worst_key = 0.0, ""
     for k, v in ours.items():
         if k in f.files:
-            e = _rel_err(v, f[k])
+            e = _rel_err(v, f[k], floor=1e-30)
             if e >= worst:
                 worst, worst_key = e, k
     for k in f.files:
@@ -330,7 +334,7 @@ def check_action_layers(path: str, x64: bool) -> list[Row]:
             tt = control.dyn_thrust_torques(act, c)
             rows += [
                 Row(f"action_layers {layer} ({k} calls) [RPM]", _max_abs(rpm, f[f"{layer}_rpm"]), _tol(x64, 1e-3, 0.1)),
-                Row(f"action_layers {layer} thrust/torques (relative)", _rel_err(tt, f[f"{layer}_thrust_torques"]), _tol(x64, 1e-12, 1e-6)),
+                Row(f"action_layers {layer} thrust/torques (relative)", _rel_err(tt, f[f"{layer}_thrust_torques"], floor=1e-9), _tol(x64, 1e-12, 1e-6)),
                 Row(f"action_layers {layer} NNLS-used flags (mismatches)", float(np.sum(np.asarray(used) != f[f"{layer}_nnls_used"])), 0),
             ]
     return rows

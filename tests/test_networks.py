@@ -1,0 +1,87 @@
+"""Layer shapes and parameter counts of spec §3, and the init choices that matter."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from trvae_jax import networks as nets
+
+KEY = jax.random.PRNGKey(0)
+IMG = jnp.zeros((2, 48, 64, 4), jnp.uint8)
+
+
+def _shapes(module, *args):
+    out, state = jax.eval_shape(lambda: module.init_with_output(KEY, *args, capture_intermediates=True))
+    return out, state
+
+
+def test_encoder_shapes_and_parameter_count():
+    enc = nets.NatureEncoder(head="vae", latent_dim=64)
+    params = enc.init(KEY, IMG)
+    assert nets.param_count(params) == 119_264
+    _, inter = enc.apply(params, IMG, capture_intermediates=True, mutable=["intermediates"])
+    t = inter["intermediates"]["trunk"]
+    assert t["conv1"]["__call__"][0].shape == (2, 11, 15, 32)
+    assert t["conv2"]["__call__"][0].shape == (2, 4, 6, 64)
+    assert t["conv3"]["__call__"][0].shape == (2, 2, 4, 64)
+    sizes = {k: nets.param_count(v) for k, v in params["params"]["trunk"].items()}
+    assert sizes == {"conv1": 8_224, "conv2": 32_832, "conv3": 36_928}
+    assert nets.param_count(params["params"]["pixel_head"]["fc"]) == 32_832
+
+
+def test_decoder_shapes_and_parameter_count():
+    dec = nets.NatureDecoder()
+    z = jnp.zeros((3, 64))
+    params = dec.init(KEY, z)
+    assert nets.param_count(params) == 129_636
+    out, inter = dec.apply(params, z, capture_intermediates=True, mutable=["intermediates"])
+    i = inter["intermediates"]
+    assert i["deconv1"]["__call__"][0].shape == (3, 4, 6, 64)
+    assert i["deconv2"]["__call__"][0].shape == (3, 11, 15, 32)
+    assert out.shape == (3, 48, 64, 4)
+    sizes = {k: nets.param_count(v) for k, v in params["params"].items()}
+    assert sizes == {"fc": 33_280, "deconv1": 36_928, "deconv2": 51_232, "deconv3": 8_196}
+
+
+def test_log_sigma_squash_bounds_and_init():
+    enc = nets.NatureEncoder(head="vae")
+    params = enc.init(KEY, IMG)
+    rng = np.random.default_rng(0)
+    img = jnp.asarray(rng.integers(0, 256, size=(8, 48, 64, 4)), jnp.uint8)
+    mu, ls = enc.apply(params, img)
+    assert mu.shape == ls.shape == (8, 64)
+    assert float(ls.min()) >= -10.0 and float(ls.max()) <= 2.0
+    # big pre-activations saturate at the bounds exactly as the formula says
+    f = lambda s: -10.0 + 0.5 * 12.0 * (jnp.tanh(s) + 1.0)  # noqa: E731
+    np.testing.assert_allclose(f(jnp.asarray([-50.0, 0.0, 50.0])), [-10.0, -4.0, 2.0])
+    # uint8 images are scaled by 1/255 inside the encoder
+    np.testing.assert_allclose(enc.apply(params, img)[0], enc.apply(params, img.astype(jnp.float32) / 255.0)[0], atol=1e-5)
+
+
+def test_actor_critic_heads():
+    actor = nets.Actor(action_dim=3)
+    p = actor.init(KEY, jnp.zeros((5, 64)))
+    mean, std = actor.apply(p, jnp.ones((5, 64)))
+    assert mean.shape == (5, 3) and std.shape == (3,)
+    np.testing.assert_allclose(std, 0.5 / (1 + np.exp(-1.0)), rtol=1e-6)  # 0.366 at init
+    assert float(jnp.abs(mean).max()) < 0.1  # gain 0.01 output layer
+    assert set(p["params"]["base"]) == {"feature_norm", "fc0", "ln0", "fc1", "ln1", "fc2", "ln2"}
+    critic = nets.Critic()
+    pc = critic.init(KEY, jnp.zeros((5, 256)))
+    assert critic.apply(pc, jnp.ones((5, 256))).shape == (5,)
+    assert pc["params"]["base"]["fc0"]["kernel"].shape == (256, 64)
+    # orthogonal init: W^T W = gain^2 I for the square hidden layers
+    w = np.asarray(pc["params"]["base"]["fc1"]["kernel"])
+    np.testing.assert_allclose(w.T @ w, 2.0 * np.eye(64), atol=1e-4)
+
+
+def test_pixel_mappo_nets():
+    pa = nets.PixelActor(action_dim=4)
+    p = pa.init(KEY, IMG)
+    m, s = pa.apply(p, IMG)
+    assert m.shape == (2, 4) and s.shape == (4,)
+    pc = nets.PixelCritic()
+    stacked = jnp.zeros((2, 48, 64, 16), jnp.uint8)
+    q = pc.init(KEY, stacked)
+    assert pc.apply(q, stacked).shape == (2,)
+    assert q["params"]["encoder"]["trunk"]["conv1"]["kernel"].shape == (8, 8, 16, 32)

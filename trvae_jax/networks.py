@@ -1,0 +1,167 @@
+"""Networks of spec ``shared/spec/algorithm.md`` §3 (flax linen).
+
+* ``NatureEncoder``: the MA2CL ``CNNLayer`` trunk (3 VALID convs) with a "pixel", "vae" or "ae"
+  head; images stay uint8 until its first line.
+* ``NatureDecoder``: its mirror with PyTorch ConvTranspose semantics (``transpose_kernel=True``).
+* ``MLPBase`` (on-policy, layer_N = 2), ``Actor`` / ``Critic`` heads, the state-independent
+  Gaussian std, and the pixel-MAPPO actor and critic.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+RELU_GAIN = float(np.sqrt(2.0))
+
+
+def _orth(gain: float):
+    return nn.initializers.orthogonal(scale=gain)
+
+
+def _dense(features: int, gain: float = RELU_GAIN, name: str | None = None) -> nn.Dense:
+    return nn.Dense(features, kernel_init=_orth(gain), bias_init=nn.initializers.zeros, name=name)
+
+
+def _conv(features: int, kernel: int, stride: int, name: str) -> nn.Conv:
+    return nn.Conv(features, (kernel, kernel), (stride, stride), padding="VALID",
+                   kernel_init=_orth(RELU_GAIN), bias_init=nn.initializers.zeros, name=name)
+
+
+class NatureTrunk(nn.Module):
+    """Conv 8x8/4 (32), 4x4/2 (64), 3x3/1 (64), ReLU, VALID; [B, 48, 64, C] -> [B, 512]."""
+
+    @nn.compact
+    def __call__(self, obs: Array) -> Array:
+        x = obs.astype(jnp.float32) / 255.0 if obs.dtype == jnp.uint8 else obs
+        x = nn.relu(_conv(32, 8, 4, "conv1")(x))
+        x = nn.relu(_conv(64, 4, 2, "conv2")(x))
+        x = nn.relu(_conv(64, 3, 1, "conv3")(x))
+        return x.reshape(x.shape[:-3] + (-1,))
+
+
+class PixelHead(nn.Module):
+    """Dense 512 -> 64, ReLU, LayerNorm: the MA2CL CNNLayer output ``h``."""
+
+    features: int = 64
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        return nn.LayerNorm(epsilon=1e-5, name="ln")(nn.relu(_dense(self.features, name="fc")(x)))
+
+
+class NatureEncoder(nn.Module):
+    """Shared image encoder. ``head``: 'vae' -> (mu, log_sigma), 'ae' -> z, 'pixel' -> h."""
+
+    head: Literal["vae", "ae", "pixel"] = "vae"
+    latent_dim: int = 64
+    log_sigma_min: float = -10.0
+    log_sigma_max: float = 2.0
+
+    @nn.compact
+    def __call__(self, obs: Array):
+        h = PixelHead(name="pixel_head")(NatureTrunk(name="trunk")(obs))
+        if self.head == "pixel":
+            return h
+        if self.head == "ae":
+            z = _dense(self.latent_dim, 1.0, name="fc")(h)
+            return jnp.tanh(nn.LayerNorm(epsilon=1e-5, name="ln")(z))
+        mu = _dense(self.latent_dim, 1.0, name="mu")(h)
+        s = _dense(self.latent_dim, 1.0, name="log_sigma")(h)
+        lo, hi = self.log_sigma_min, self.log_sigma_max
+        return mu, lo + 0.5 * (hi - lo) * (jnp.tanh(s) + 1.0)
+
+
+class NatureDecoder(nn.Module):
+    """Mirror of the trunk: Dense d -> 512, ConvT 3x3/1 (64), 5x5/2 (32), 8x8/4 (C), linear out."""
+
+    channels: int = 4
+
+    @nn.compact
+    def __call__(self, z: Array) -> Array:
+        x = nn.relu(_dense(512, name="fc")(z)).reshape(z.shape[:-1] + (2, 4, 64))
+
+        def deconv(f, k, s, gain, name):
+            return nn.ConvTranspose(f, (k, k), (s, s), padding="VALID", transpose_kernel=True,
+                                    kernel_init=_orth(gain), bias_init=nn.initializers.zeros, name=name)
+
+        x = nn.relu(deconv(64, 3, 1, RELU_GAIN, "deconv1")(x))
+        x = nn.relu(deconv(32, 5, 2, RELU_GAIN, "deconv2")(x))
+        return deconv(self.channels, 8, 4, 1.0, "deconv3")(x)
+
+
+class MLPBase(nn.Module):
+    """on-policy MLPBase (layer_N = 2): LayerNorm(in), then 3 x (Dense 64, ReLU, LayerNorm)."""
+
+    hidden: int = 64
+    layers: int = 2
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        x = nn.LayerNorm(epsilon=1e-5, name="feature_norm")(x)
+        for i in range(self.layers + 1):
+            x = nn.LayerNorm(epsilon=1e-5, name=f"ln{i}")(nn.relu(_dense(self.hidden, name=f"fc{i}")(x)))
+        return x
+
+
+class GaussianStd(nn.Module):
+    """State-independent std: 0.5 sigmoid(rho), rho0 = 1 (MA2CL), or exp(rho), rho0 = 0."""
+
+    action_dim: int
+    kind: Literal["sigmoid", "exp"] = "sigmoid"
+
+    @nn.compact
+    def __call__(self) -> Array:
+        init = 1.0 if self.kind == "sigmoid" else 0.0
+        rho = self.param("rho", nn.initializers.constant(init), (self.action_dim,))
+        return 0.5 * jax.nn.sigmoid(rho) if self.kind == "sigmoid" else jnp.exp(rho)
+
+
+class Actor(nn.Module):
+    """Shared actor on a latent or a state vector: MLPBase -> mean (gain 0.01), and the std."""
+
+    action_dim: int
+    std_param: Literal["sigmoid", "exp"] = "sigmoid"
+
+    @nn.compact
+    def __call__(self, x: Array) -> tuple[Array, Array]:
+        mean = _dense(self.action_dim, 0.01, name="mean")(MLPBase(name="base")(x))
+        return mean, GaussianStd(self.action_dim, self.std_param, name="std")()
+
+
+class Critic(nn.Module):
+    """Centralised value on the concatenated agents' inputs [..., N * d] -> [...]."""
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        return _dense(1, 1.0, name="value")(MLPBase(name="base")(x))[..., 0]
+
+
+class PixelActor(nn.Module):
+    """Pixel-MAPPO actor: trunk -> pixel head -> action mean (no MLP in between), and the std."""
+
+    action_dim: int
+    std_param: Literal["sigmoid", "exp"] = "sigmoid"
+
+    @nn.compact
+    def __call__(self, obs: Array) -> tuple[Array, Array]:
+        h = NatureEncoder(head="pixel", name="encoder")(obs)
+        return _dense(self.action_dim, 0.01, name="mean")(h), GaussianStd(self.action_dim, self.std_param, name="std")()
+
+
+class PixelCritic(nn.Module):
+    """Pixel-MAPPO critic: its own trunk on all agents' frames stacked on channels [.., 48, 64, 4N]."""
+
+    @nn.compact
+    def __call__(self, stacked: Array) -> Array:
+        return _dense(1, 1.0, name="value")(NatureEncoder(head="pixel", name="encoder")(stacked))[..., 0]
+
+
+def param_count(params) -> int:
+    """Number of scalars in a parameter pytree."""
+    return int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
