@@ -61,7 +61,7 @@ def _rollout(env, num_envs, steps, scale, key):
 
 @pytest.mark.parametrize("task", ["flock", "leader_follower"])
 @pytest.mark.parametrize("action", ["PID", "DYN", "RPM"])
-@pytest.mark.parametrize("n", [1, 4, pytest.param(7, marks=pytest.mark.slow), pytest.param(16, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("n", [1, 4] + [pytest.param(n, marks=pytest.mark.slow) for n in (7, 16)])
 def test_jit_vmap_all_combinations(task, action, n):
     env = envs.make(task, n, action)
     s0 = jax.jit(env.reset)(KEY)
@@ -186,6 +186,15 @@ def test_paper_reward_form_option():
     np.testing.assert_allclose(r, [0.0, -(0.3 - 0.0) ** 2, -(0.1 - 0.3) ** 2], atol=1e-7)
     r = np.asarray(tasks.agent_rewards("leader_follower", pos, "paper"))
     np.testing.assert_allclose(r[1], -(1 / 3) * (0.1**2 + 0.3**2 + 0.5**2), atol=1e-7)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["flock", "leader_follower"])
+def test_32_agents(task):
+    env = envs.AutoReset(envs.make(task, 32, "PID"))
+    final, (pos, rew, done, nonfinite, _) = _rollout(env, 2, 10, 1.0, KEY)
+    assert pos.shape == (10, 2, 32, 3) and np.isfinite(np.asarray(pos)).all()
+    np.testing.assert_allclose(final.obs.state.shape, (2, 32, 12))
 
 
 @pytest.mark.slow

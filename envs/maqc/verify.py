@@ -303,7 +303,8 @@ def check_pid(path: str, x64: bool) -> list[Row]:
         Row("pid_cases: pos_e", _max_abs(out.pos_e, f["pos_e"]), st),
         Row("pid_cases: yaw_e", _angle_err(out.yaw_e, f["yaw_e"]), st),
         Row("pid_cases: target_euler", _angle_err(out.target_euler, f["target_euler"]), st),
-        Row("pid_cases: thrust_pwm (relative)", _rel_err(out.thrust_pwm, f["thrust_pwm"]), st),
+        # PWM = (sqrt(T / 4 KF) - 4070.3) / 0.2685 cancels near 0: judged over the PWM range.
+        Row("pid_cases: thrust_pwm (error / 65535)", _max_abs(out.thrust_pwm, f["thrust_pwm"]) / PID.max_pwm, st),
         Row("pid_cases: post last_rpy", _angle_err(new.last_rpy, f["post_last_rpy"]), st),
         Row("pid_cases: post integral_pos_e", _max_abs(new.integral_pos_e, f["post_integral_pos_e"]), st),
         Row("pid_cases: post integral_rpy_e", _max_abs(new.integral_rpy_e, f["post_integral_rpy_e"]), st),
@@ -332,9 +333,11 @@ def check_action_layers(path: str, x64: bool) -> list[Row]:
         else:
             rpm, used = jax.jit(control.dyn_action, static_argnums=1)(act, c)
             tt = control.dyn_thrust_torques(act, c)
+            # T = GRAVITY (a0 + 1) cancels near a0 = -1: judge each column against its scale.
+            scale = np.array([c.gravity, 0.05 * c.max_xy_torque, 0.05 * c.max_xy_torque, 0.05 * c.max_z_torque])
             rows += [
                 Row(f"action_layers {layer} ({k} calls) [RPM]", _max_abs(rpm, f[f"{layer}_rpm"]), _tol(x64, 1e-3, 0.1)),
-                Row(f"action_layers {layer} thrust/torques (relative)", _rel_err(tt, f[f"{layer}_thrust_torques"], floor=1e-9), _tol(x64, 1e-12, 1e-6)),
+                Row(f"action_layers {layer} thrust/torques (error / scale)", float(np.max(np.abs(np.asarray(tt, np.float64) - f[f"{layer}_thrust_torques"]) / scale)), _tol(x64, 1e-12, 1e-6)),
                 Row(f"action_layers {layer} NNLS-used flags (mismatches)", float(np.sum(np.asarray(used) != f[f"{layer}_nnls_used"])), 0),
             ]
     return rows
