@@ -496,6 +496,48 @@ def check_closed_loop(path: str, x64: bool, backend: str) -> list[Row]:
     return rows
 
 
+def check_camera(path: str, x64: bool) -> list[Row]:
+    """Ground/sky classification, ground depth, depth code and checker parity (spec §7.1).
+
+    Object (drone, landmark) pixels, shadows and RGB error are not checked yet: the caster has
+    no objects so far (issue 3).
+    """
+    import jax
+
+    from envs.maqc import camera
+
+    f = np.load(path)
+    name = os.path.basename(path)
+    s_count, n = f["rgba"].shape[:2]
+    render = jax.jit(camera.render)
+    total = wrong = code_off = parity_ok = parity_n = 0
+    worst = 0.0
+    dt = np.float64 if x64 else np.float32
+    for k in range(s_count):
+        rgba, _, z = (np.asarray(x) for x in render(f["drone_pos"][k].astype(dt), f["drone_quat"][k].astype(dt)))
+        seg = f["seg"][k]
+        scene = (seg == 0) | (seg == -1)
+        ours_ground = np.isfinite(z)
+        total += int(scene.sum())
+        wrong += int(((ours_ground != (seg == 0)) & scene).sum())
+        g = (seg == 0) & ours_ground
+        if g.any():
+            ref = f["depth_m"][k][g]
+            worst = max(worst, float(np.max(np.abs(z[g] - ref) / ref)))
+            code_off += int((np.abs(rgba[..., 3][g].astype(int) - f["rgba"][k][..., 3][g].astype(int)) > 1).sum())
+            even_ref = np.isin(f["rgba"][k][..., 0][g], [239, 222])
+            even_ours = np.isin(rgba[..., 0][g], [239, 222])
+            parity_ok += int((even_ref == even_ours).sum())
+            parity_n += int(g.sum())
+    tag = f"{name} ({s_count} scenes x {n} drones)"
+    return [
+        Row(f"{tag}: ground/sky pixels misclassified (of {total})", float(wrong), 0),
+        Row(f"{tag}: ground depth (relative)", worst, 1e-4),
+        Row(f"{tag}: ground depth code, pixels off by more than 1", float(code_off), 0),
+        Row(f"{tag}: checker parity wrong (fraction of ground pixels)", 1.0 - parity_ok / max(parity_n, 1), 1e-3),
+    ]
+
+
 # --- driver ------------------------------------------------------------------------------------
 
 CheckFn = Callable[[str, bool], list]
@@ -509,7 +551,7 @@ def _checks(backend: str) -> list[tuple[str, CheckFn]]:
         (r"rewards\.npz", check_rewards),
         (r"physics_\w+\.npz", lambda p, x: check_physics(p, x, backend) + (check_contacts(p, x) if backend == "mjx" else [])),
         (r"closed_loop_(pid|dyn|rpm)\.npz", lambda p, x: check_closed_loop(p, x, backend)),
-        (r"camera_frames_n\d+\.npz", None),
+        (r"camera_frames_n\d+\.npz", check_camera),
     ]
 
 
@@ -522,10 +564,9 @@ def run(directory: str, x64: bool = False, backend: str = "mjx", only: str | Non
             continue
         for pattern, fn in _checks(backend):
             if re.fullmatch(pattern, base):
-                if fn is None:
-                    print(f"SKIP {base}: the camera checks come with the camera (issue 3)", flush=True)
-                    break
                 new = fn(path, x64)
+                if fn is check_camera:
+                    print(f"SKIP {base}: object pixels, shadows and RGB error (no objects in the caster yet)", flush=True)
                 for r in new:
                     _print_row(r)
                 rows += new
