@@ -255,7 +255,7 @@ def pyb_step_mjx(
     return data.replace(qpos=qpos, qvel=qvel), s
 
 
-def contact_flags(model: mjx.Model, data: mjx.Data, geom_drone: Array, num_agents: int) -> Array:
+def contact_flags(data: mjx.Data, geom_drone: Array, num_agents: int) -> Array:
     """bool[A]: drone has at least one active contact (distance <= 0) in ``data``.
 
     ``geom_drone`` [ngeom] maps each geom to its drone index, or -1.

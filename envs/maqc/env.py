@@ -195,7 +195,7 @@ class MAQCEnv:
         if data is None:
             return dynamics.pyb_step(drones, rpm, c, cfg.physics), None, no_contact
         data, drones = dynamics.pyb_step_mjx(self.mjx_model, data, drones, rpm, c, cfg.physics)
-        contact = dynamics.contact_flags(self.mjx_model, data, self._geom_drone, self.num_agents)
+        contact = dynamics.contact_flags(data, self._geom_drone, self.num_agents)
         return drones, data, contact
 
     def _step(self, state: EnvState, action: Array) -> EnvState:

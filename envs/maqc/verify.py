@@ -263,7 +263,7 @@ def check_contacts(path: str, x64: bool) -> list[Row]:
 
         def body(carry, rpm):
             d, s = dynamics.pyb_step_mjx(model, carry[0], carry[1], rpm, c, "PYB")
-            return (d, s), dynamics.contact_flags(model, d, geom_drone, n)
+            return (d, s), dynamics.contact_flags(d, geom_drone, n)
 
         return jax.lax.scan(body, (data0.replace(qpos=qpos, qvel=qvel), s), rpms)[1]
 
