@@ -10,11 +10,6 @@ KEY = jax.random.PRNGKey(0)
 IMG = jnp.zeros((2, 48, 64, 4), jnp.uint8)
 
 
-def _shapes(module, *args):
-    out, state = jax.eval_shape(lambda: module.init_with_output(KEY, *args, capture_intermediates=True))
-    return out, state
-
-
 def test_encoder_shapes_and_parameter_count():
     enc = nets.NatureEncoder(head="vae", latent_dim=64)
     params = enc.init(KEY, IMG)

@@ -19,7 +19,6 @@ def x64():
 
 
 def test_quat_to_mat_and_euler_match_scipy():
-    rng = np.random.default_rng(0)
     q = Rotation.random(200, random_state=1).as_quat()  # (x, y, z, w)
     np.testing.assert_allclose(rot.quat_to_mat(jnp.asarray(q)), Rotation.from_quat(q).as_matrix(), atol=1e-14)
     rpy = np.asarray(rot.euler_from_quat(jnp.asarray(q)))
@@ -30,7 +29,6 @@ def test_quat_to_mat_and_euler_match_scipy():
     # Intrinsic XYZ, as the PID controller's scipy call.
     m = Rotation.from_quat(q).as_matrix()
     np.testing.assert_allclose(rot.intrinsic_xyz_from_mat(jnp.asarray(m)), Rotation.from_matrix(m).as_euler("XYZ"), atol=1e-12)
-    del rng
 
 
 def test_quat_mul_matches_scipy():

@@ -1,7 +1,6 @@
 """The fidelity tool on the public fixtures, and on altered copies (it must be able to fail)."""
 
 import pathlib
-import shutil
 import subprocess
 import sys
 
@@ -71,7 +70,6 @@ def test_verify_takes_sizes_from_the_files(fixtures_dir, tmp_path):
     # and the same folder with one reward off fails
     flock[3, 2] += 1e-3
     np.savez(tmp_path / "rewards.npz", N5_pos=pos, N5_flock_reward=flock, N5_flock_reward_sum=flock.sum(1))
-    shutil.rmtree(tmp_path / "physics_cut.npz", ignore_errors=True)
     (tmp_path / "physics_cut.npz").unlink()
     r = _verify(tmp_path)
     assert r.returncode == 1 and "FAIL" in r.stdout

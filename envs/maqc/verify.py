@@ -148,9 +148,10 @@ def check_physics(path: str, x64: bool, backend: str) -> list[Row]:
     model = data0 = None
     if backend == "mjx":
         jac = "sparse" if jax.default_backend() == "cpu" else "dense"
-        mj, _ = scene.build_model(n, c, landmarks=False, jacobian=jac)
+        mj, info = scene.build_model(n, c, landmarks=False, jacobian=jac)
         model = mjx.put_model(mj, impl="jax")
         data0 = mjx.make_data(model, impl="jax")
+        geom_drone = jnp.asarray(info.geom_drone)
 
     def one(mode):
         def step(s, rpm, data):
@@ -169,10 +170,13 @@ def check_physics(path: str, x64: bool, backend: str) -> list[Row]:
 
         @jax.jit
         def rollout(s, rpms):
+            """States [T, ...] and, with MJX contacts, the per-drone contact flags [T, A]."""
+
             def body(carry, rpm):
                 s, data = carry
                 s, data = step(s, rpm, data)
-                return (s, data), s
+                hit = jnp.zeros((n,), bool) if data is None else dynamics.contact_flags(data, geom_drone, n)
+                return (s, data), (s, hit)
 
             return jax.lax.scan(body, (s, with_data(s)), rpms)[1]
 
@@ -183,6 +187,7 @@ def check_physics(path: str, x64: bool, backend: str) -> list[Row]:
         return rollout, jax.vmap(single)
 
     rows = []
+    contact_diffs = []  # first MJX contact step minus the reference's, PYB cases that touch
     for mode in modes:
         rollout, single = one(mode)
         errs = {"pos": 0.0, "vel": 0.0, "ang": 0.0, "quat": 0.0}
@@ -196,7 +201,9 @@ def check_physics(path: str, x64: bool, backend: str) -> list[Row]:
                 f["rpy_rates0"][ci] if mode == "DYN" else None,
             )
             with jax.default_matmul_precision("highest"):
-                out = rollout(s0, jnp.asarray(rpm, s0.pos.dtype))
+                out, hit = rollout(s0, jnp.asarray(rpm, s0.pos.dtype))
+            if mode == "PYB" and model is not None and f["PYB_contact"][ci].any():
+                contact_diffs.append(_first(np.asarray(hit), n_steps) - _first(f["PYB_contact"][ci], n_steps))
             stop_flags = f["DYN_ill_conditioned"][ci] if mode == "DYN" else f[f"{mode}_contact"][ci]
             t_end = _first(stop_flags, n_steps)
             compared += t_end
@@ -236,49 +243,10 @@ def check_physics(path: str, x64: bool, backend: str) -> list[Row]:
         ]
         if mode != "DYN":
             rows.append(Row(f"{name} {mode} one physics step from recorded states (relative)", one_step, _tol(x64, 1e-12, 1e-6)))
+    if contact_diffs:  # informational: MJX's collision proxies against Bullet's contacts
+        rows.append(Row(f"{name} PYB first contact step, ours - reference (max |diff| over {len(contact_diffs)} cases)",
+                        float(np.max(np.abs(contact_diffs))), 3, f"diffs {contact_diffs} physics steps", info=True))
     return rows
-
-
-def check_contacts(path: str, x64: bool) -> list[Row]:
-    """First-contact step of every PYB case with the MJX collision proxies (informational)."""
-    import jax
-    import jax.numpy as jnp
-    from mujoco import mjx
-
-    from envs.maqc import dynamics, scene
-    from envs.maqc.constants import DRONE as c
-
-    f = np.load(path)
-    name = os.path.basename(path)
-    n_cases, n_steps, n = f["rpm"].shape[:3]
-    jac = "sparse" if jax.default_backend() == "cpu" else "dense"
-    mj, info = scene.build_model(n, c, landmarks=False, jacobian=jac)
-    model = mjx.put_model(mj, impl="jax")
-    data0 = mjx.make_data(model, impl="jax")
-    geom_drone = jnp.asarray(info.geom_drone)
-
-    @jax.jit
-    def rollout(s, rpms):
-        qpos, qvel = dynamics.drones_to_qpos_qvel(s, data0.qpos, data0.qvel)
-
-        def body(carry, rpm):
-            d, s = dynamics.pyb_step_mjx(model, carry[0], carry[1], rpm, c, "PYB")
-            return (d, s), dynamics.contact_flags(d, geom_drone, n)
-
-        return jax.lax.scan(body, (data0.replace(qpos=qpos, qvel=qvel), s), rpms)[1]
-
-    diffs = []
-    for ci in range(n_cases):
-        if not f["PYB_contact"][ci].any():
-            continue
-        s0 = _drone_state(f["pos0"][ci], f["quat0"][ci], f["vel0"][ci], f["ang_vel0_world"][ci], f["quat0"][ci], np.zeros((n, 4)))
-        with jax.default_matmul_precision("highest"):
-            con = np.asarray(rollout(s0, jnp.asarray(f["rpm"][ci], s0.pos.dtype)))
-        diffs.append(_first(con, n_steps) - _first(f["PYB_contact"][ci], n_steps))
-    if not diffs:
-        return []
-    return [Row(f"{name} PYB first contact step, ours - reference (max |diff| over {len(diffs)} cases)",
-                float(np.max(np.abs(diffs))), 3, f"diffs {diffs} physics steps", info=True)]
 
 
 def check_pid(path: str, x64: bool) -> list[Row]:
@@ -549,7 +517,7 @@ def _checks(backend: str) -> list[tuple[str, CheckFn]]:
         (r"pid_cases\.npz", check_pid),
         (r"action_layers\.npz", check_action_layers),
         (r"rewards\.npz", check_rewards),
-        (r"physics_\w+\.npz", lambda p, x: check_physics(p, x, backend) + (check_contacts(p, x) if backend == "mjx" else [])),
+        (r"physics_\w+\.npz", lambda p, x: check_physics(p, x, backend)),
         (r"closed_loop_(pid|dyn|rpm)\.npz", lambda p, x: check_closed_loop(p, x, backend)),
         (r"camera_frames_n\d+\.npz", check_camera),
     ]
