@@ -35,6 +35,7 @@ _LANDMARK_GEOMS = {
     "teddy_vhacd": ("sphere", "0.0266", (0.07, 0.05, 0.03)),
 }
 LANDMARK_MASS = 0.1  # kg (spec §4.4)
+LANDMARK_COM_OFFSET = np.array([_LANDMARK_GEOMS[n][2] for n in LANDMARK_NAMES])  # body frame [4, 3]
 
 
 @dataclasses.dataclass(frozen=True)
