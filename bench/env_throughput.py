@@ -37,6 +37,7 @@ VARIANTS = {
 
 def make_env(task, n, action, variant, jacobian):
     opts = dict(VARIANTS[variant])
+    opts.setdefault("obs", "kin")  # state observations: physics throughput (the camera has its own bench)
     contacts = opts.pop("_contacts", True)
     if opts.get("backend") != "jax":
         opts["jacobian"] = jacobian

@@ -58,6 +58,7 @@ class EnvState:
     step: Array  # i32[] env steps since reset
     key: Array  # PRNG key for in-episode noise
     episode: EpisodeStats
+    frame: Any = None  # u8[A, 48, 64, 4] last clean camera frames (vision obs), held between renders
 
 
 def zero_stats(dtype) -> EpisodeStats:

@@ -1,42 +1,108 @@
-"""Camera core against the PyBullet frames: ray model, ground and sky pixels (spec §7.1)."""
+"""Camera in the env: fixture frames at reset, the 24 Hz render hold, noise modes, metric depth.
+
+The per-fixture camera checks (ground/sky, depth, depth code, parity, RGB error, IoU) run in
+``test_verify.py`` through ``envs.maqc.verify``; the depth arithmetic is checked per pixel against
+``mujoco.mj_ray`` in ``test_camera_mj_ray.py``.
+"""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import envs
 from envs.maqc import camera
 
 
-@pytest.mark.parametrize("name", ["camera_frames_n4.npz", "camera_frames_n7.npz"])
-def test_ground_and_sky_match_the_fixture(fixtures_dir, name):
-    f = np.load(fixtures_dir / name)
-    s, n = f["rgba"].shape[:2]
-    render = jax.jit(camera.render)
-    total = wrong_class = 0
-    worst_rel = 0.0
-    code_off = parity_ok = parity_n = 0
-    for k in range(s):
-        eye, *_ = camera.camera_basis(f["drone_pos"][k].astype(np.float32), f["drone_quat"][k].astype(np.float32))
-        np.testing.assert_allclose(eye, f["cam_eye"][k], atol=1e-6)
-        rgba, zb, z = (np.asarray(x) for x in render(f["drone_pos"][k].astype(np.float32), f["drone_quat"][k].astype(np.float32)))
-        seg = f["seg"][k]
-        scene = (seg == 0) | (seg == -1)  # pixels whose truth is ground or sky
-        ours_ground = np.isfinite(z)
-        total += scene.sum()
-        wrong_class += ((ours_ground != (seg == 0)) & scene).sum()
-        g = (seg == 0) & ours_ground
-        ref = f["depth_m"][k]
-        worst_rel = max(worst_rel, float(np.max(np.abs(z[g] - ref[g]) / ref[g])))
-        code_off += int((np.abs(rgba[..., 3][g].astype(int) - f["rgba"][k][..., 3][g].astype(int)) > 1).sum())
-        # checker parity: our lit/shadow pair of the right square colour
-        ref_rgb = f["rgba"][k][..., :3][g].astype(int)
-        even = np.isin(ref_rgb[:, 0], [239, 222])
-        ours_even = np.isin(rgba[..., 0][g], [239, 222])
-        parity_ok += int((even == ours_even).sum())
-        parity_n += int(g.sum())
-        sky = (seg == -1) & ~ours_ground
-        assert (rgba[sky][:, :3] == 255).all() and (rgba[sky][:, 3] == 254).all()
-    assert wrong_class == 0, f"{wrong_class} of {total} ground/sky pixels misclassified"
-    assert worst_rel <= 1e-4, worst_rel
-    assert code_off == 0
-    assert parity_ok / parity_n >= 0.999, parity_ok / parity_n
+@pytest.fixture(scope="module")
+def env4():
+    return envs.make("flock", 4, "PID")
+
+
+def test_reset_frames_match_the_original(env4, fixtures_dir):
+    ref = np.load(fixtures_dir / "camera_frames_n4.npz")
+    assert ref["scene"][0] == "flock_reset"
+    px = np.asarray(jax.jit(env4.reset)(jax.random.PRNGKey(0)).obs.pixels)
+    assert px.shape == (4, 48, 64, 4) and px.dtype == np.uint8
+    err = np.abs(px.astype(int) - ref["rgba"][0].astype(int))
+    assert err[..., :3].mean() <= 10.0, err[..., :3].mean()
+    # depth code: exact except at object silhouettes (proxy shapes)
+    assert (err[..., 3] <= 1).mean() >= 0.97, (err[..., 3] <= 1).mean()
+    # leader-follower starts from the same configuration: identical frames
+    lf = jax.jit(envs.make("leader_follower", 4, "PID").reset)(jax.random.PRNGKey(0)).obs.pixels
+    np.testing.assert_array_equal(np.asarray(lf), px)
+
+
+def test_render_hold_new_frame_on_odd_steps(env4):
+    step = jax.jit(env4.step)
+    s = jax.jit(env4.reset)(jax.random.PRNGKey(0))
+    frames, states = [np.asarray(s.obs.pixels)], [s]
+    for _ in range(4):
+        s = step(s, jnp.full((4, 3), 0.5))
+        frames.append(np.asarray(s.obs.pixels))
+        states.append(s)
+    changed = [bool((frames[i + 1] != frames[i]).any()) for i in range(4)]
+    assert changed == [True, False, True, False]  # steps 1..4
+    # step 4 shows the render of the state after step 3
+    s3 = states[3]
+    np.testing.assert_array_equal(frames[4], np.asarray(jax.jit(env4.render)(s3.drones, s3.data)))
+
+
+def test_render_every_step_switch_and_frames_follow_the_state():
+    env = envs.make("flock", 2, "RPM", render_every=1)
+    step = jax.jit(env.step)
+    s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    for _ in range(3):
+        s = step(s, jnp.ones((2, 4)))
+        np.testing.assert_array_equal(np.asarray(s.obs.pixels), np.asarray(jax.jit(env.render)(s.drones, s.data)))
+
+
+def test_noise_modes_statistics():
+    clean = envs.make("flock", 4, "PID")
+    shared = envs.make("flock", 4, "PID", obs_noise="shared", obs_noise_std=(10.0,))
+    agent = envs.make("flock", 4, "PID", obs_noise="agent", obs_noise_std=(10.0, 5.0, 2.0, 5.0))
+    key = jax.random.PRNGKey(3)
+    c = np.asarray(jax.jit(clean.reset)(key).obs.pixels).astype(float)
+    s = np.asarray(jax.jit(shared.reset)(key).obs.pixels).astype(float)
+    a = np.asarray(jax.jit(agent.reset)(key).obs.pixels).astype(float)
+    mid = (c > 40) & (c < 215)  # away from the clipping at 0 and 255
+    ds, da = s - c, a - c
+    # shared: the same noise image for every agent where none is clipped
+    both = mid[0] & mid[1]
+    np.testing.assert_array_equal(ds[0][both], ds[1][both])
+    assert np.std(ds[0][mid[0]]) == pytest.approx(10.0, rel=0.1)
+    for i, sigma in enumerate((10.0, 5.0, 2.0, 5.0)):
+        assert np.std(da[i][mid[i]]) == pytest.approx(np.sqrt(sigma**2 + 1 / 12), rel=0.1)
+    assert abs(np.corrcoef(da[0][both], da[1][both])[0, 1]) < 0.05  # independent per agent
+
+
+def test_noise_option_errors():
+    with pytest.raises(ValueError, match="one sigma per agent"):
+        envs.make("flock", 3, "PID", obs_noise="agent", obs_noise_std=(10.0, 5.0))
+    with pytest.raises(ValueError, match="obs_noise"):
+        envs.make("flock", 3, "PID", obs="kin", obs_noise="shared")
+    with pytest.raises(ValueError, match="render_every"):
+        envs.make("flock", 3, "PID", render_every=0)
+    with pytest.raises(ValueError, match="depth"):
+        envs.make("flock", 3, "PID", depth="linear")
+
+
+def test_metric_depth_is_the_inverse_of_the_depth_code():
+    env = envs.make("flock", 2, "PID", depth="metric")
+    px = np.asarray(jax.jit(env.reset)(jax.random.PRNGKey(0)).obs.pixels)
+    assert px.dtype == np.float32
+    code = np.asarray(jax.jit(envs.make("flock", 2, "PID").reset)(jax.random.PRNGKey(0)).obs.pixels)
+    near, far = camera.CameraConfig.near, camera.CameraConfig.far
+    zb = far / (far - near) * (1 - near / px[..., 3])
+    np.testing.assert_array_less(np.abs(np.floor(255 * zb) - code[..., 3].astype(float)), 1.01)
+    np.testing.assert_array_equal(px[..., :3], code[..., :3].astype(np.float32))
+
+
+def test_vmap_over_envs_equals_one_by_one():
+    pos = np.array([[0.0, 0.0, 0.3], [0.2, 0.0, 0.3], [0.0, 0.3, 0.5]], np.float32)
+    quat = np.tile(np.array([0, 0, 0, 1], np.float32), (3, 1))
+    batch = np.stack([pos, pos + [0.1, -0.2, 0.05]])
+    many = jax.jit(jax.vmap(camera.render, in_axes=(0, 0)))(batch, np.stack([quat, quat]))
+    for e in range(2):
+        one = jax.jit(camera.render)(batch[e], quat)
+        np.testing.assert_array_equal(np.asarray(many.rgba[e]), np.asarray(one.rgba))

@@ -33,7 +33,7 @@ def test_bad_construction_names_the_problem(kwargs, words):
 
 
 def test_wrong_action_shape_is_caught_at_trace_time():
-    env = envs.make("flock", 3, "PID", backend="jax")
+    env = envs.make("flock", 3, "PID", backend="jax", obs="kin")
     s = env.reset(KEY)
     with pytest.raises(ValueError, match=r"action has shape \(3, 4\).*expects \(3, 3\)"):
         jax.jit(env.step)(s, jnp.zeros((3, 4)))
@@ -63,7 +63,7 @@ def _rollout(env, num_envs, steps, scale, key):
 @pytest.mark.parametrize("action", ["PID", "DYN", "RPM"])
 @pytest.mark.parametrize("n", [1, 4] + [pytest.param(n, marks=pytest.mark.slow) for n in (7, 16)])
 def test_jit_vmap_all_combinations(task, action, n):
-    env = envs.make(task, n, action)
+    env = envs.make(task, n, action, obs="kin")
     s0 = jax.jit(env.reset)(KEY)
     assert s0.obs.state.shape == (n, 12) and s0.obs.global_state.shape == (n, 12 * n)
     assert s0.drones.pos.dtype == jnp.float32
@@ -79,7 +79,7 @@ def test_jit_vmap_all_combinations(task, action, n):
 def test_random_actions_hit_the_ground_and_rest_on_it():
     """Contacts are resolved: with random RPM actions drones reach the ground within a fraction of
     a second (the original: 7-55 control steps) and then do not sink through it."""
-    env = envs.make("flock", 4, "RPM")
+    env = envs.make("flock", 4, "RPM", obs="kin")
     _, (pos, _, _, _, contact) = _rollout(env, 4, 144, 1.0, KEY)  # 3 s
     contact = np.asarray(contact)
     first = contact.any(-1).argmax(0)  # per env, first control step with a contact
@@ -90,7 +90,7 @@ def test_random_actions_hit_the_ground_and_rest_on_it():
 
 
 def test_drone_at_rest_on_the_ground_stays_there():
-    env = envs.make("flock", 2, "RPM")
+    env = envs.make("flock", 2, "RPM", obs="kin")
     a = jnp.full((2, 4), -20.0)  # rpm = 0: motors off
     s = env.reset(KEY)
     step = jax.jit(env.step)
@@ -104,7 +104,7 @@ def test_drone_at_rest_on_the_ground_stays_there():
 
 def test_free_fall_dyn_closed_form():
     """DYN physics, motors off: semi-implicit Euler gives z_n = z0 - g dt^2 n (n + 1) / 2."""
-    env = envs.make("flock", 3, "RPM", physics="DYN")
+    env = envs.make("flock", 3, "RPM", physics="DYN", obs="kin")
     s = env.reset(KEY)
     a = jnp.full((3, 4), -20.0)
     step = jax.jit(env.step)
@@ -118,7 +118,7 @@ def test_free_fall_dyn_closed_form():
 
 def test_hover_rpm_holds_altitude_in_free_flight():
     """PYB physics at exactly HOVER_RPM: thrust equals weight, damping is zero at rest."""
-    env = envs.make("leader_follower", 2, "RPM", backend="jax")
+    env = envs.make("leader_follower", 2, "RPM", backend="jax", obs="kin")
     s = env.reset(KEY)
     step = jax.jit(env.step)
     for _ in range(48):
@@ -131,7 +131,7 @@ def test_mjx_and_jax_backends_agree_in_free_flight():
     a = jnp.asarray(np.random.default_rng(0).uniform(-0.3, 0.3, (30, 4, 4)), jnp.float32)
     out = {}
     for backend in ("mjx", "jax"):
-        env = envs.make("flock", 4, "RPM", backend=backend)
+        env = envs.make("flock", 4, "RPM", backend=backend, obs="kin")
         s = env.reset(KEY)
         step = jax.jit(env.step)
         for t in range(30):
@@ -143,7 +143,7 @@ def test_mjx_and_jax_backends_agree_in_free_flight():
 
 def test_autoreset_episode_of_242_steps_and_controller_carry_over():
     for reset_controller in (False, True):
-        env = envs.make("flock", 2, "PID", backend="jax", auto_reset=True, reset_controller=reset_controller)
+        env = envs.make("flock", 2, "PID", backend="jax", auto_reset=True, reset_controller=reset_controller, obs="kin")
         s = env.reset(KEY)
         step = jax.jit(env.step)
         total = 0.0
@@ -160,7 +160,7 @@ def test_autoreset_episode_of_242_steps_and_controller_carry_over():
 
 
 def test_non_finite_state_is_rolled_back_and_ends_the_episode():
-    env = envs.make("flock", 2, "RPM")
+    env = envs.make("flock", 2, "RPM", obs="kin")
     s = env.reset(KEY)
     s1 = jax.jit(env.step)(s, jnp.full((2, 4), jnp.nan))
     assert bool(s1.nonfinite) and bool(s1.done)
@@ -171,7 +171,7 @@ def test_non_finite_state_is_rolled_back_and_ends_the_episode():
 def test_float64_when_x64_is_enabled():
     jax.config.update("jax_enable_x64", True)
     try:
-        env = envs.make("flock", 2, "DYN", backend="jax")
+        env = envs.make("flock", 2, "DYN", backend="jax", obs="kin")
         s = jax.jit(env.step)(env.reset(KEY), jnp.zeros((2, 4)))
         assert s.drones.pos.dtype == jnp.float64 and s.reward.dtype == jnp.float64
     finally:
@@ -191,7 +191,7 @@ def test_paper_reward_form_option():
 @pytest.mark.slow
 @pytest.mark.parametrize("task", ["flock", "leader_follower"])
 def test_32_agents(task):
-    env = envs.AutoReset(envs.make(task, 32, "PID"))
+    env = envs.AutoReset(envs.make(task, 32, "PID", obs="kin"))
     final, (pos, rew, done, nonfinite, _) = _rollout(env, 2, 10, 1.0, KEY)
     assert pos.shape == (10, 2, 32, 3) and np.isfinite(np.asarray(pos)).all()
     np.testing.assert_allclose(final.obs.state.shape, (2, 32, 12))
@@ -199,7 +199,7 @@ def test_32_agents(task):
 
 @pytest.mark.slow
 def test_1e5_random_steps_no_nan():
-    env = envs.AutoReset(envs.make("flock", 4, "RPM"))
+    env = envs.AutoReset(envs.make("flock", 4, "RPM", obs="kin"))
     final, (pos, rew, done, nonfinite, _) = _rollout(env, 64, 1563, 3.0, jax.random.PRNGKey(3))
     assert np.isfinite(np.asarray(pos)).all() and np.isfinite(np.asarray(rew)).all()
     assert int(final.episode.finished.sum()) >= 64 * 6

@@ -16,11 +16,13 @@ from jax import Array
 from mujoco import mjx
 
 from envs.core import Box, EnvState, Observation, zero_stats
-from envs.maqc import control, dynamics, rotation as rot, scene, tasks
+from envs.maqc import camera, control, dynamics, rotation as rot, scene, tasks
 from envs.maqc.constants import CF2X, DRONE, PID, PIDGains
 
 BACKENDS = ("mjx", "jax")
-OBS_TYPES = ("kin",)
+OBS_TYPES = ("rgbd", "kin")
+DEPTH_MODES = ("code", "metric")
+NOISE_MODES = ("none", "shared", "agent")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,8 +37,22 @@ class MAQCConfig:
     """Action layer: 'RPM', 'DYN', 'PID' or their 'ONE_D_*' forms (spec §6)."""
     physics: str = "PYB"
     """'PYB' (what MA2CL runs), 'DYN' (explicit model) or 'PYB_GND_DRAG_DW'."""
-    obs: str = "kin"
-    """Observation type: 'kin' (the 12-dim KIN vector)."""
+    obs: str = "rgbd"
+    """'rgbd' (every drone's 64x48 RGB-D camera frame, the paper's setting; KIN stays in
+    ``obs.state``) or 'kin' (the 12-dim KIN vector only, no camera, no landmarks)."""
+    render_every: int = 2
+    """A new camera frame every k env steps (on steps 1, 1+k, ...), the last one repeated in
+    between: 2 is the original's 24 Hz render hold at 48 Hz control, 1 renders every step."""
+    depth: str = "code"
+    """Alpha channel: 'code' (uint8 floor(255 z_b), MA2CL) or 'metric' (float32 frames, metres)."""
+    shadows: bool = True
+    """Cast hard shadows from the light (spec §7.1)."""
+    obs_noise: str = "none"
+    """Noisy-observation experiment (algorithm.md §13): 'none', 'shared' (one N(0, sigma^2) image
+    per env and step for all agents) or 'agent' (independent per agent)."""
+    obs_noise_std: tuple[float, ...] = (10.0,)
+    """sigma in 0-255 units: one value for 'shared'; one per agent for 'agent' (paper, N=4:
+    (10, 5, 2, 5))."""
     backend: str = "mjx"
     """'mjx' (contacts resolved by MuJoCo MJX) or 'jax' (free flight only, the spec's integrator)."""
     drone_collision: str = "sphere"
@@ -67,6 +83,23 @@ def validate(cfg: MAQCConfig) -> None:
     _check_choice("physics", cfg.physics, dynamics.PHYSICS_MODES)
     _check_choice("obs", cfg.obs, OBS_TYPES)
     _check_choice("backend", cfg.backend, BACKENDS)
+    _check_choice("depth", cfg.depth, DEPTH_MODES)
+    _check_choice("obs_noise", cfg.obs_noise, NOISE_MODES)
+    if isinstance(cfg.render_every, bool) or not isinstance(cfg.render_every, (int, np.integer)) or cfg.render_every < 1:
+        raise ValueError(f"render_every must be an integer >= 1, got {cfg.render_every!r}")
+    std = np.atleast_1d(np.asarray(cfg.obs_noise_std, dtype=float))
+    if cfg.obs_noise != "none":
+        if cfg.obs != "rgbd" or cfg.depth != "code":
+            raise ValueError("obs_noise applies to uint8 camera frames: it needs obs='rgbd' and depth='code'")
+        if not np.all(np.isfinite(std)) or np.any(std < 0):
+            raise ValueError(f"obs_noise_std must be finite and >= 0, got {cfg.obs_noise_std!r}")
+        if cfg.obs_noise == "shared" and std.size != 1:
+            raise ValueError(f"obs_noise='shared' takes one sigma, got {cfg.obs_noise_std!r}")
+        if cfg.obs_noise == "agent" and std.size != int(cfg.num_agents):
+            raise ValueError(
+                f"obs_noise='agent' needs one sigma per agent ({cfg.num_agents}), got {cfg.obs_noise_std!r}; "
+                "the paper's values for 4 agents are (10, 5, 2, 5)"
+            )
     _check_choice("drone_collision", cfg.drone_collision, scene.DRONE_COLLISIONS)
     _check_choice("reward_form", cfg.reward_form, tasks.REWARD_FORMS)
     _check_choice("jacobian", cfg.jacobian, ("auto", "sparse", "dense"))
@@ -109,6 +142,9 @@ class MAQCEnv:
             self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
             self._geom_drone = jnp.asarray(self.scene_info.geom_drone)
         self._init_pos = drone.init_positions(self.num_agents)
+        self.vision = cfg.obs == "rgbd"
+        self.camera_cfg = camera.CameraConfig(shadows=cfg.shadows)
+        self._frame_cache: dict[str, np.ndarray] = {}
 
     # -- spaces ---------------------------------------------------------------------------------
     @property
@@ -134,11 +170,13 @@ class MAQCEnv:
             data = mjx.make_data(self.mjx_model, impl="jax")
             qpos, qvel = dynamics.drones_to_qpos_qvel(drones, data.qpos, data.qvel)
             data = data.replace(qpos=qpos, qvel=qvel)
+        key, sub = jax.random.split(key)
+        frame = self._reset_frame() if self.vision else None
         return EnvState(
             drones=drones,
             ctrl=control.PIDState.zeros(a, dt),
             data=data,
-            obs=self._observe(drones),
+            obs=self._observe(drones, frame, sub),
             reward=jnp.zeros((a,), dt),
             agent_reward=jnp.zeros((a,), dt),
             done=jnp.zeros((), bool),
@@ -148,6 +186,7 @@ class MAQCEnv:
             step=jnp.zeros((), jnp.int32),
             key=key,
             episode=zero_stats(dt),
+            frame=frame,
         )
 
     # -- step -----------------------------------------------------------------------------------
@@ -217,6 +256,13 @@ class MAQCEnv:
         ctrl = keep(ctrl, state.ctrl)
         data = keep(data, state.data) if data is not None else None
 
+        frame, key = state.frame, state.key
+        if self.vision:
+            fresh = (state.step % self.cfg.render_every) == 0  # new frames on steps 1, 1+k, ...
+            frame = jax.lax.cond(fresh, lambda: self.render(drones, data), lambda: state.frame)
+            key, sub = jax.random.split(key)
+        else:
+            sub = key
         agent_reward = tasks.agent_rewards(self.cfg.task, drones.pos, self.cfg.reward_form)
         team = jnp.sum(agent_reward)
         time_up = tasks.is_done(state.step * c.aggr_phy_steps, c)
@@ -224,7 +270,9 @@ class MAQCEnv:
             drones=drones,
             ctrl=ctrl,
             data=data,
-            obs=self._observe(drones),
+            obs=self._observe(drones, frame, sub),
+            frame=frame,
+            key=key,
             reward=jnp.broadcast_to(team, (self.num_agents,)),
             agent_reward=agent_reward,
             done=time_up | ~finite,
@@ -235,6 +283,10 @@ class MAQCEnv:
         )
 
     def landmark_poses(self, state: EnvState) -> tuple[Array, Array]:
+        """Landmark body poses of ``state`` (see ``landmark_poses_of``)."""
+        return self.landmark_poses_of(state.data)
+
+    def landmark_poses_of(self, data) -> tuple[Array, Array]:
         """Landmark body poses for the camera: positions [L, 3] and quaternions (x, y, z, w) [L, 4].
 
         Body origins are the spawn points moved with the body; ``scene_info.landmark_com_offset``
@@ -243,12 +295,51 @@ class MAQCEnv:
         n_l = self.scene_info.num_landmarks if self._uses_mjx else 0
         if n_l == 0:
             return jnp.zeros((0, 3), self.dtype), jnp.zeros((0, 4), self.dtype)
-        q = state.data.qpos[7 * self.num_agents : 7 * (self.num_agents + n_l)].reshape(n_l, 7)
+        q = data.qpos[7 * self.num_agents : 7 * (self.num_agents + n_l)].reshape(n_l, 7)
         return q[:, :3], rot.wxyz_to_xyzw(q[:, 3:])
 
-    def _observe(self, drones) -> Observation:
+    def _reset_frame(self) -> Array:
+        """The camera frames of the (fixed) initial configuration, computed once per dtype.
+
+        Every episode starts from the same poses, so ``AutoReset`` (which builds a reset state
+        every step) never pays for a render.
+        """
+        key = str(self.dtype)
+        if key not in self._frame_cache:
+            with jax.ensure_compile_time_eval():
+                a = self.num_agents
+                pos = jnp.asarray(self._init_pos, self.dtype)
+                quat = jnp.tile(jnp.asarray([0.0, 0.0, 0.0, 1.0], self.dtype), (a, 1))
+                n_l = self.scene_info.num_landmarks if self._uses_mjx else 0
+                lm_pos = jnp.asarray(scene.LANDMARK_INIT_POS[:n_l], self.dtype)
+                lm_quat = jnp.tile(jnp.asarray([0.0, 0.0, 0.0, 1.0], self.dtype), (n_l, 1))
+                frames = camera.render(pos, quat, lm_pos, lm_quat, self.camera_cfg)  # eager, once
+                out = camera.metric_frames(frames, self.camera_cfg.far) if self.cfg.depth == "metric" else frames.rgba
+                self._frame_cache[key] = np.asarray(out)
+        return jnp.asarray(self._frame_cache[key])
+
+    def render(self, drones, data) -> Array:
+        """Every drone's camera frame of this state: uint8 [A, 48, 64, 4] (float32 with depth='metric')."""
+        lm_pos, lm_quat = self.landmark_poses_of(data)
+        frames = camera.render(drones.pos, drones.quat, lm_pos, lm_quat, self.camera_cfg)
+        if self.cfg.depth == "metric":
+            return camera.metric_frames(frames, self.camera_cfg.far)
+        return frames.rgba
+
+    def _observe(self, drones, frame, key) -> Observation:
         kin = tasks.kin_obs(self.cfg.task, drones.pos, drones.rpy, drones.vel, drones.ang_vel)
         flat = kin.reshape(-1)
-        return Observation(state=kin, global_state=jnp.broadcast_to(flat, (self.num_agents,) + flat.shape))
+        glob = jnp.broadcast_to(flat, (self.num_agents,) + flat.shape)
+        pixels = None
+        if self.vision:
+            pixels = frame if self.cfg.obs_noise == "none" else self._noisy(frame, key)
+        return Observation(state=kin, global_state=glob, pixels=pixels)
 
-
+    def _noisy(self, frame: Array, key: Array) -> Array:
+        """algorithm.md §13: Gaussian noise on the 0-255 scale, all 4 channels, rounded and clipped."""
+        std = np.atleast_1d(np.asarray(self.cfg.obs_noise_std, np.float32))
+        if self.cfg.obs_noise == "shared":
+            xi = std[0] * jax.random.normal(key, frame.shape[1:])[None]
+        else:
+            xi = jnp.asarray(std)[:, None, None, None] * jax.random.normal(key, frame.shape)
+        return jnp.clip(jnp.round(frame.astype(jnp.float32) + xi), 0, 255).astype(jnp.uint8)
