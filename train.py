@@ -1,0 +1,72 @@
+"""Train MAPPO with a representation variant on MAQC: ``python train.py --task flock --agents 7``.
+
+Defaults are the paper preset (TRVAE, PID, 2M env steps for flock, 1M for leader-follower).
+``--preset cpu-smoke`` finishes in a minute or two on a laptop CPU; ``--preset throughput`` is
+for GPUs. Every run directory holds config.json, metrics.jsonl, checkpoints/ and policy/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
+    from trvae_jax.config import PRESETS, VARIANTS
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--task", default="flock", help="flock or leader-follower")
+    ap.add_argument("--agents", type=int, default=4, help="number of drones (agent 0 is the leader)")
+    ap.add_argument("--action", default="PID", help="action layer: PID, DYN or RPM")
+    ap.add_argument("--variant", default="trvae", help=f"representation: {', '.join(VARIANTS)}")
+    ap.add_argument("--preset", default="paper", help=f"named defaults: {', '.join(PRESETS)}")
+    ap.add_argument("--num-seeds", type=int, default=1, help="seeds trained in one program (vmapped)")
+    ap.add_argument("--seed", type=int, default=0, help="seed s uses PRNGKey(seed + s)")
+    ap.add_argument("--total-steps", type=int, default=None, help="env steps per seed (default: the preset's / the task's)")
+    ap.add_argument("--num-envs", type=int, default=None, help="parallel envs per seed (E)")
+    ap.add_argument("--num-steps", type=int, default=None, help="rollout length per iteration (T)")
+    ap.add_argument("--ppo-epoch", type=int, default=None)
+    ap.add_argument("--num-mini-batch", type=int, default=None)
+    ap.add_argument("--obs-noise", default="none", help="noisy-observation experiment: none, shared or agent")
+    ap.add_argument("--obs-noise-std", default="10", help="comma-separated sigmas (one for shared, one per agent)")
+    ap.add_argument("--iters-per-chunk", type=int, default=None, help="iterations per compiled chunk / console line")
+    ap.add_argument("--eval-every", type=int, default=None, help="deterministic evaluation every k iterations (0: never)")
+    ap.add_argument("--run-dir", default=None, help="default: runs/<task>-<agents>a-<variant>-<time>")
+    ap.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --run-dir")
+    return ap.parse_args(argv), ap
+
+
+def main(argv=None) -> int:
+    args, ap = parse(argv)
+    from trvae_jax import checkpoint
+    from trvae_jax.config import ConfigError, make_config
+
+    if args.resume and not args.run_dir:
+        ap.error("--resume needs --run-dir")
+    try:
+        std = tuple(float(x) for x in str(args.obs_noise_std).split(",") if x.strip())
+    except ValueError:
+        ap.error(f"--obs-noise-std must be comma-separated numbers, got {args.obs_noise_std!r}")
+    ppo = {k: v for k, v in dict(num_envs=args.num_envs, num_steps=args.num_steps, ppo_epoch=args.ppo_epoch,
+                                  num_mini_batch=args.num_mini_batch).items() if v is not None}
+    log = {k: v for k, v in dict(iters_per_chunk=args.iters_per_chunk, eval_every=args.eval_every).items() if v is not None}
+    over = dict(task=args.task.replace("-", "_"), agents=args.agents, action=args.action.upper(), variant=args.variant,
+                seed=args.seed, num_seeds=args.num_seeds, obs_noise=args.obs_noise, obs_noise_std=std)
+    if args.total_steps is not None:
+        over["total_steps"] = args.total_steps
+    try:
+        cfg = make_config(args.preset, **over, ppo=ppo, log=log)
+        from trvae_jax.run import run
+
+        summary = run(cfg, args.run_dir, resume=args.resume)
+    except (ConfigError, checkpoint.CheckpointError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    last = summary.get("last", {})
+    ret = last.get("episode_return", float("nan"))
+    print(f"final episode return {ret:.3f}" + (f"; deterministic eval {summary['eval_return']}" if summary.get("eval_return") else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

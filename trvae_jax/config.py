@@ -1,0 +1,248 @@
+"""Training configuration: nested frozen dataclasses, named presets and ``validate``.
+
+Defaults are the paper preset (``shared/spec/algorithm.md`` §11-§12). A preset is a set of named
+overrides applied on top; any field can then be overridden again (``train.py`` flags). Derived
+sizes are properties, never written back. Nothing in a config is ever a traced array.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any
+
+VARIANTS = ("trvae", "vae", "ae", "pixels", "truestate")
+PLANNED_VARIANTS = {"ma2cl": "the MA2CL auxiliary loss (spec §10.1) is not implemented yet"}
+TASK_STEPS = {"flock": 2_000_000, "leader_follower": 1_000_000}  # paper Sec. 5.1
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid; the message names the field."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    num_envs: int = 20
+    """Parallel environments per seed (E)."""
+    num_steps: int = 200
+    """Rollout length per iteration (T)."""
+    ppo_epoch: int = 5
+    num_mini_batch: int = 4
+    """Minibatches per epoch; each holds (E*T)/num_mini_batch (env, time) pairs with all agents."""
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    """PPO ratio clip, also the value clip."""
+    ent_coef: float = 0.01
+    value_coef: float = 1.0
+    huber_delta: float = 10.0
+    value_norm_beta: float = 0.99999
+    max_grad_norm: float = 0.5
+    """Global-norm clip, per parameter group."""
+    adam_eps: float = 1e-6
+    actor_lr: float = 5e-4
+    critic_lr: float = 5e-3
+
+    @property
+    def batch_pairs(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def minibatch_pairs(self) -> int:
+        return self.batch_pairs // self.num_mini_batch
+
+
+@dataclasses.dataclass(frozen=True)
+class ReprConfig:
+    latent_dim: int = 64
+    log_sigma_min: float = -10.0
+    log_sigma_max: float = 2.0
+    beta1: float = 1e-7
+    """KL to the prior (VAE, TRVAE)."""
+    beta2: float = 1e-6
+    """KL to the previous encoder (TRVAE only)."""
+    ae_lambda: float = 1e-6
+    encoder_lr: float = 5e-4
+    decoder_lr: float = 5e-4
+    decoder_weight_decay: float = 1e-7
+    rl_latent: str = "sample"
+    """'sample' (z = mu + sigma eps, the paper) or 'mean'."""
+    recon_target: str = "sac_ae_5bit"
+    """'sac_ae_5bit' (SAC+AE's dequantised 5-bit target) or 'unit' (o / 255)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LogConfig:
+    iters_per_chunk: int = 5
+    """Training iterations per compiled chunk (one console line each)."""
+    eval_every: int = 5
+    """Deterministic evaluation every k iterations (rounded up to whole chunks); 0 = never."""
+    eval_episodes: int = 10
+    checkpoint_every: int = 10
+    """Save a resume checkpoint every k chunks (and always at the end); 0 = only at the end."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    task: str = "flock"
+    agents: int = 4
+    action: str = "PID"
+    variant: str = "trvae"
+    preset: str = "paper"
+    seed: int = 0
+    num_seeds: int = 1
+    total_steps: int = 0
+    """Env steps per seed; 0 = the task's paper budget (flock 2M, leader-follower 1M)."""
+    obs_noise: str = "none"
+    obs_noise_std: tuple[float, ...] = (10.0,)
+    render_every: int = 2
+    ppo: PPOConfig = PPOConfig()
+    repr: ReprConfig = ReprConfig()
+    log: LogConfig = LogConfig()
+    memory_budget_gb: float = 0.0
+    """Refuse rollout buffers larger than this (0 = 60 % of the device's memory)."""
+
+    @property
+    def task_name(self) -> str:
+        return self.task.replace("-", "_")
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.ppo.batch_pairs
+
+    @property
+    def budget(self) -> int:
+        return self.total_steps or TASK_STEPS.get(self.task_name, 2_000_000)
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, self.budget // self.steps_per_iteration)
+
+    @property
+    def num_chunks(self) -> int:
+        return -(-self.num_iterations // self.log.iters_per_chunk)
+
+    @property
+    def pixels(self) -> bool:
+        return self.variant != "truestate"
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    # tiny: two envs, short rollouts, one epoch; finishes in about a minute on 2 CPU cores
+    "cpu-smoke": {
+        "total_steps": 512,
+        "ppo": {"num_envs": 2, "num_steps": 64, "ppo_epoch": 1, "num_mini_batch": 2},
+        "log": {"iters_per_chunk": 2, "eval_every": 4, "eval_episodes": 2, "checkpoint_every": 1},
+    },
+    # many envs and short rollouts for GPUs (spec §12 "suggested start")
+    "throughput": {
+        "total_steps": 20_000_000,
+        "ppo": {"num_envs": 512, "num_steps": 64, "ppo_epoch": 5, "num_mini_batch": 8},
+        "log": {"iters_per_chunk": 5, "eval_every": 25, "eval_episodes": 16, "checkpoint_every": 10},
+    },
+}
+
+
+def _replace(obj, overrides: dict[str, Any], where: str = ""):
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    kw = {}
+    for name, value in overrides.items():
+        if name not in fields:
+            raise ConfigError(f"unknown config field {where}{name!r}; known: {', '.join(fields)}")
+        current = getattr(obj, name)
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            value = _replace(current, value, f"{where}{name}.")
+        kw[name] = value
+    return dataclasses.replace(obj, **kw)
+
+
+def make_config(preset: str = "paper", **overrides) -> TrainConfig:
+    """The preset's config with ``overrides`` (nested dicts for ``ppo``, ``repr``, ``log``)."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+    cfg = _replace(TrainConfig(preset=preset), PRESETS[preset])
+    return _replace(cfg, overrides)
+
+
+def to_dict(cfg: TrainConfig) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(d: dict) -> TrainConfig:
+    """Inverse of ``to_dict`` (for config.json and checkpoints)."""
+    d = dict(d)
+    for name, cls in (("ppo", PPOConfig), ("repr", ReprConfig), ("log", LogConfig)):
+        if name in d:
+            d[name] = cls(**d[name])
+    if "obs_noise_std" in d:
+        d["obs_noise_std"] = tuple(d["obs_noise_std"])
+    return TrainConfig(**d)
+
+
+def rollout_bytes(cfg: TrainConfig) -> int:
+    """Bytes of the uint8 image buffer of one iteration, all seeds (spec §4 layout)."""
+    per_obs = 48 * 64 * 4 if cfg.pixels else 4 * 12 * (cfg.agents + 1)
+    return (cfg.ppo.num_steps + 1) * cfg.ppo.num_envs * cfg.agents * per_obs * cfg.num_seeds
+
+
+def _device_memory_bytes() -> int:
+    import jax
+
+    dev = jax.devices()[0]
+    try:
+        stats = dev.memory_stats() or {}
+        if "bytes_limit" in stats:
+            return int(stats["bytes_limit"])
+    except Exception:  # CPU backends have no memory stats
+        pass
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError):
+        return 16 << 30
+
+
+def _positive_int(name: str, value) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
+
+
+def validate(cfg: TrainConfig) -> None:
+    """Raise ``ConfigError`` naming the first bad field (before anything is traced)."""
+    from envs.maqc.tasks import TASKS
+
+    if cfg.task_name not in TASKS:
+        raise ConfigError(f"unknown task {cfg.task!r}; known: flock, leader-follower")
+    if cfg.variant in PLANNED_VARIANTS:
+        raise ConfigError(f"variant {cfg.variant!r}: {PLANNED_VARIANTS[cfg.variant]}; available: {', '.join(VARIANTS)}")
+    if cfg.variant not in VARIANTS:
+        raise ConfigError(f"unknown variant {cfg.variant!r}; known: {', '.join(VARIANTS)}")
+    if cfg.preset not in PRESETS:
+        raise ConfigError(f"unknown preset {cfg.preset!r}; known: {', '.join(PRESETS)}")
+    _positive_int("agents", cfg.agents)
+    _positive_int("num_seeds", cfg.num_seeds)
+    for name in ("num_envs", "num_steps", "ppo_epoch", "num_mini_batch"):
+        _positive_int(f"ppo.{name}", getattr(cfg.ppo, name))
+    for name in ("iters_per_chunk", "eval_episodes"):
+        _positive_int(f"log.{name}", getattr(cfg.log, name))
+    if isinstance(cfg.total_steps, bool) or not isinstance(cfg.total_steps, int) or cfg.total_steps < 0:
+        raise ConfigError(f"total_steps must be an integer >= 0, got {cfg.total_steps!r}")
+    if cfg.ppo.batch_pairs % cfg.ppo.num_mini_batch:
+        raise ConfigError(
+            f"ppo.num_envs * ppo.num_steps = {cfg.ppo.batch_pairs} (env, time) pairs do not divide into "
+            f"ppo.num_mini_batch = {cfg.ppo.num_mini_batch} minibatches"
+        )
+    if cfg.repr.rl_latent not in ("sample", "mean"):
+        raise ConfigError(f"repr.rl_latent must be 'sample' or 'mean', got {cfg.repr.rl_latent!r}")
+    if cfg.repr.recon_target not in ("sac_ae_5bit", "unit"):
+        raise ConfigError(f"repr.recon_target must be 'sac_ae_5bit' or 'unit', got {cfg.repr.recon_target!r}")
+    if cfg.action.upper() not in ("PID", "DYN", "RPM"):
+        raise ConfigError(f"unknown action layer {cfg.action!r}; known: PID, DYN, RPM")
+    need = rollout_bytes(cfg)
+    budget = cfg.memory_budget_gb * 1e9 if cfg.memory_budget_gb > 0 else 0.6 * _device_memory_bytes()
+    if need > budget:
+        raise ConfigError(
+            f"the rollout buffer needs {need / 1e9:.1f} GB (num_steps+1={cfg.ppo.num_steps + 1} x "
+            f"num_envs={cfg.ppo.num_envs} x agents={cfg.agents} x 48x64x4 bytes x num_seeds={cfg.num_seeds}), "
+            f"more than the {budget / 1e9:.1f} GB budget: lower ppo.num_envs or ppo.num_steps"
+        )

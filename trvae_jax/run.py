@@ -1,0 +1,139 @@
+"""The only Python loop: compile, run chunks, log, evaluate, checkpoint (STYLE §4, §8).
+
+``run(cfg, run_dir, resume=False)`` writes ``config.json`` (resolved config, versions, git hash),
+``metrics.jsonl`` (one line per iteration, namespaced keys, mean over seeds plus per-seed
+returns), resume checkpoints and the policy export, and prints one console line per chunk.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import time
+
+import jax
+import numpy as np
+
+from trvae_jax import __version__
+from trvae_jax import checkpoint as ckpt
+from trvae_jax import config as config_lib
+from trvae_jax.trainer import make_train, seed_keys
+
+
+def _versions() -> dict:
+    out = {"trvae_jax": __version__, "jax": jax.__version__, "backend": jax.default_backend(),
+           "device": jax.devices()[0].device_kind}
+    for mod in ("flax", "optax", "mujoco", "orbax.checkpoint"):
+        try:
+            out[mod] = __import__(mod, fromlist=["__version__"]).__version__
+        except Exception:  # noqa: BLE001 - best effort
+            pass
+    try:
+        here = os.path.dirname(os.path.abspath(__file__))
+        out["git"] = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True,
+                                    timeout=5).stdout.strip() or None
+    except Exception:  # noqa: BLE001
+        out["git"] = None
+    return out
+
+
+def default_run_dir(cfg: config_lib.TrainConfig) -> str:
+    return os.path.join("runs", f"{cfg.task_name}-{cfg.agents}a-{cfg.variant}-{time.strftime('%Y%m%d-%H%M%S')}")
+
+
+def _fmt(x: float) -> str:
+    return "nan" if not math.isfinite(x) else (f"{x:.3g}" if abs(x) < 1e4 else f"{x:.3e}")
+
+
+def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = False, quiet: bool = False) -> dict:
+    """Train ``cfg``; returns a summary dict (final metrics, eval returns, timings)."""
+    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+    config_lib.validate(cfg)
+    run_dir = run_dir or default_run_dir(cfg)
+    if resume:
+        path = ckpt.latest(run_dir)
+        if path is None:
+            raise ckpt.CheckpointError(f"--resume: no checkpoint in {os.path.join(run_dir, 'checkpoints')}")
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump({"config": config_lib.to_dict(cfg), "versions": _versions()}, f, indent=1)
+
+    gb = config_lib.rollout_bytes(cfg) / 1e9
+    say(f"trvae-jax {cfg.variant} on {cfg.task_name}, {cfg.agents} agents, {cfg.action.upper()}, preset {cfg.preset}, "
+        f"{cfg.num_seeds} seed(s) x {cfg.ppo.num_envs} envs x {cfg.ppo.num_steps} steps; "
+        f"{cfg.num_iterations} iterations; rollout buffer {gb:.3f} GB; device {jax.devices()[0].device_kind}")
+    trainer = make_train(cfg)
+    runner = trainer.init_seeds(seed_keys(cfg))
+    if resume:
+        runner, meta = ckpt.restore(path, runner, cfg)
+        say(f"resumed from {path} (iteration {meta['iteration']}, {meta['env_steps']} env steps)")
+
+    start_it = int(np.asarray(runner.iteration)[0])
+    metrics_path = os.path.join(run_dir, "metrics.jsonl")
+    if not resume and os.path.exists(metrics_path):
+        os.remove(metrics_path)
+    per_chunk = cfg.log.iters_per_chunk
+    eval_keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 10_000), cfg.num_seeds)
+
+    t0 = time.perf_counter()
+    compiled = trainer.chunk.lower(runner).compile()
+    compile_s = time.perf_counter() - t0
+    say(f"compiled the training chunk ({per_chunk} iterations) in {compile_s:.1f} s")
+
+    summary: dict = {"compile_s": compile_s, "run_dir": run_dir}
+    wall0 = time.perf_counter()
+    chunk_times = []
+    last, eval_ret = {}, None
+    it = start_it
+    chunk_i = 0
+    while it < cfg.num_iterations:
+        tc = time.perf_counter()
+        runner, metrics = compiled(runner)
+        metrics = jax.device_get(metrics)  # [K, iters] scalars only
+        dt = time.perf_counter() - tc
+        chunk_times.append(dt)
+        it = int(np.asarray(runner.iteration)[0])
+        steps = int(np.asarray(runner.env_steps)[0])
+        chunk_i += 1
+        with open(metrics_path, "a") as f:
+            for j in range(per_chunk):
+                row = {"iteration": it - per_chunk + j + 1, "env_steps": steps - (per_chunk - 1 - j) * cfg.steps_per_iteration,
+                       "wall_s": time.perf_counter() - wall0}
+                for k, v in metrics.items():
+                    col = np.asarray(v)[:, j].astype(float)
+                    row[f"train/{k}"] = float(np.nanmean(col)) if np.isfinite(col).any() else float("nan")
+                row["train/episode_return_seeds"] = [float(x) for x in np.asarray(metrics["episode_return"])[:, j]]
+                row["perf/env_steps_per_s"] = cfg.steps_per_iteration * per_chunk * cfg.num_seeds / dt
+                f.write(json.dumps(row) + "\n")
+        last = {k: float(np.nanmean(np.asarray(v)[:, -1])) if np.isfinite(np.asarray(v)[:, -1]).any() else float("nan")
+                for k, v in metrics.items()}
+        line = (f"it {it:5d}/{cfg.num_iterations}  steps {steps:,}  {cfg.steps_per_iteration * per_chunk * cfg.num_seeds / dt:,.0f} sps  "
+                f"return {_fmt(last['episode_return'])}  pi {_fmt(last['policy_loss'])}  v {_fmt(last['value_loss'])}")
+        if "recon" in last:
+            line += f"  rec {_fmt(last['recon'])}"
+        if "posterior_loss" in last:
+            line += f"  post {_fmt(last['posterior_loss'])}"
+        steady = chunk_times[1:] or chunk_times
+        remaining = math.ceil((cfg.num_iterations - it) / per_chunk) * float(np.median(steady))
+        say(line + f"  eta {remaining / 60:.1f} min")
+
+        done = it >= cfg.num_iterations
+        if cfg.log.eval_every and (done or (it // cfg.log.eval_every) != ((it - per_chunk) // cfg.log.eval_every)):
+            te = time.perf_counter()
+            ret = np.asarray(jax.device_get(trainer.evaluate(runner.train.params, eval_keys)))  # [K, episodes]
+            eval_ret = ret.mean(axis=1)
+            with open(metrics_path, "a") as f:
+                f.write(json.dumps({"iteration": it, "env_steps": steps, "eval/return": float(ret.mean()),
+                                    "eval/return_seeds": eval_ret.tolist(), "eval/seconds": time.perf_counter() - te}) + "\n")
+            say(f"  eval: deterministic return {_fmt(float(ret.mean()))} over {cfg.log.eval_episodes} episodes x {cfg.num_seeds} seed(s)")
+        if done or (cfg.log.checkpoint_every and chunk_i % cfg.log.checkpoint_every == 0):
+            ckpt.save(run_dir, runner, cfg)
+            ckpt.export_policy(run_dir, runner.train.params, cfg, trainer.env.action_size)
+
+    summary.update(last=last, eval_return=None if eval_ret is None else eval_ret.tolist(),
+                   train_s=time.perf_counter() - wall0, iterations=it, runner=runner)
+    if chunk_times:
+        say(f"done: {it} iterations in {summary['train_s']:.1f} s after {compile_s:.1f} s compile; run dir {run_dir}")
+    return summary
