@@ -1,0 +1,83 @@
+"""Learner throughput: images/s of one MAPPO(+representation) gradient step, per variant.
+
+One step = the full minibatch loss of spec §7 (encoder, decoder, actor, critic, KL to phi_old),
+its gradient and the grouped optimiser update, at the paper's minibatch of 1000 (env, time) pairs
+x N agents (4000 images for N = 4); 20 steps are scanned inside one compiled call.
+
+    python bench/learner_throughput.py --variants trvae,pixels --pairs 1000,4096
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
+
+from trvae_jax import config  # noqa: E402
+from trvae_jax.model import make_model  # noqa: E402
+from trvae_jax.trainer import make_optimizer  # noqa: E402
+
+
+def bench(variant, pairs, n, steps=20, repeats=3):
+    cfg = config.make_config("paper", variant=variant, agents=n)
+    model = make_model(cfg, 3)
+    opt = make_optimizer(cfg, model.groups)
+    params = model.init(jax.random.PRNGKey(0), n)
+    phi_old = params.get("encoder")
+    rng = np.random.default_rng(0)
+    batch = dict(pixels=jnp.asarray(rng.integers(0, 256, (pairs, n, 48, 64, 4), dtype=np.uint8)),
+                 action=jnp.zeros((pairs, n, 3)), log_prob=jnp.zeros((pairs, n)) - 2.0, value=jnp.zeros((pairs,)),
+                 target=jnp.asarray(rng.normal(size=(pairs,)), jnp.float32), advantage=jnp.asarray(rng.normal(size=(pairs,)), jnp.float32))
+
+    def run(params, opt_state, key):
+        def step(carry, k):
+            p, o = carry
+            (_, m), g = jax.value_and_grad(model.loss, has_aux=True)(p, phi_old, batch, k)
+            u, o = opt.update(g, o, p)
+            return (optax.apply_updates(p, u), o), m["total_loss"]
+
+        return jax.lax.scan(step, (params, opt_state), jax.random.split(key, steps))
+
+    f = jax.jit(run)
+    t0 = time.perf_counter()
+    c = f.lower(params, opt.init(params), jax.random.PRNGKey(1)).compile()
+    comp = time.perf_counter() - t0
+    out = c(params, opt.init(params), jax.random.PRNGKey(1))
+    jax.block_until_ready(out)
+    ts = []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        out = c(params, opt.init(params), jax.random.PRNGKey(2 + r))
+        jax.block_until_ready(out)
+        ts.append(time.perf_counter() - t0)
+    dt = sorted(ts)[len(ts) // 2]
+    assert np.isfinite(np.asarray(out[1])).all()
+    return comp, pairs * n * steps / dt, 1e3 * dt / steps
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variants", default="trvae,pixels")
+    ap.add_argument("--pairs", default="1000")
+    ap.add_argument("--agents", type=int, default=4)
+    args = ap.parse_args(argv)
+    dev = jax.devices()[0]
+    print(f"# device: {dev.platform} {dev.device_kind}, jax {jax.__version__}, N={args.agents}", flush=True)
+    print("| variant | images per step | images/s | ms per step | compile s |")
+    print("| --- | ---: | ---: | ---: | ---: |", flush=True)
+    for v in args.variants.split(","):
+        for p in map(int, args.pairs.split(",")):
+            comp, ips, ms = bench(v, p, args.agents)
+            print(f"| {v} | {p * args.agents} | {ips:,.0f} | {ms:.1f} | {comp:.1f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
