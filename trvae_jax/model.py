@@ -32,6 +32,8 @@ class Model(NamedTuple):
     loss: Callable
     groups: tuple[str, ...]
     """Parameter groups, each with its own optimiser."""
+    posterior: Callable | None = None
+    """(encoder params, pixels [B, H, W, C]) -> (mu, log_sigma) [B, d]; VAE and TRVAE only."""
 
 
 def recon_target(obs: Array, key: Array, kind: str) -> Array:
@@ -186,7 +188,10 @@ def make_model(cfg: TrainConfig, action_dim: int) -> Model:
         metrics["total_loss"] = total
         return total, metrics
 
-    return Model(init, act, value, loss, groups)
+    posterior = None
+    if variant in ("trvae", "vae"):
+        posterior = lambda enc_params, pixels: encoder.apply(enc_params, pixels)  # noqa: E731
+    return Model(init, act, value, loss, groups, posterior)
 
 
 def export_params(params: dict[str, Any], variant: str) -> dict[str, Any]:

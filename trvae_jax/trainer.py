@@ -158,6 +158,15 @@ def make_train(cfg: TrainConfig) -> Trainer:
 
         (train, _), metrics = jax.lax.scan(epoch, (train, k_upd), jax.random.split(k_upd, pc.ppo_epoch))
         metrics = jax.tree.map(jnp.mean, metrics)
+        if model.posterior is not None:  # spec §9: KL(q_new || q_old) over all rollout images
+            px = traj["obs"]["pixels"].reshape((pc.num_mini_batch, -1) + traj["obs"]["pixels"].shape[-3:])
+
+            def drift(images):
+                mu, ls = model.posterior(train.params["encoder"], images)
+                mu_o, ls_o = model.posterior(train.phi_old, images)
+                return jnp.mean(losses.gaussian_kl(mu, ls, mu_o, ls_o))
+
+            metrics["posterior_drift"] = jnp.mean(jax.lax.map(drift, px))
         n_done = jnp.sum(traj["done"])
         metrics["episode_return"] = jnp.where(n_done > 0, jnp.sum(traj["ep_ret"]) / jnp.maximum(n_done, 1), jnp.nan)
         metrics["episodes"] = n_done.astype(jnp.float32)
