@@ -36,13 +36,42 @@ def _check_run_dir(run_dir: Path, variant: str):
     assert (run_dir / "checkpoints" / "4.json").is_file() and (run_dir / "policy" / "policy.json").is_file()
 
 
-def test_cpu_smoke_trvae_flock_7_agents(tmp_path):
-    run_dir = tmp_path / "run"
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("smoke") / "run"
     p = _train("--task", "flock", "--agents", "7", "--preset", "cpu-smoke", "--run-dir", str(run_dir))
+    return run_dir, p
+
+
+def test_cpu_smoke_trvae_flock_7_agents(smoke_run):
+    run_dir, p = smoke_run
     assert p.returncode == 0, p.stderr[-3000:]
     assert math.isfinite(_finite_return(p.stdout)), p.stdout
     assert "compiled the training chunk" in p.stdout
     _check_run_dir(run_dir, "trvae")
+
+
+def test_evaluate_writes_eval_json_and_a_video(smoke_run):
+    av = pytest.importorskip("av")  # in the [test] extra: CI always has it
+    import numpy as np
+
+    run_dir, p = smoke_run
+    assert p.returncode == 0, p.stderr[-3000:]
+    video = run_dir / "eval.mp4"
+    e = subprocess.run([sys.executable, "-m", "trvae_jax.evaluate", "--run-dir", str(run_dir), "--episodes", "2",
+                        "--video", str(video)], cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert e.returncode == 0, e.stderr[-3000:]
+    ev = json.loads((run_dir / "eval.json").read_text())
+    assert len(ev["returns"]) == 2 and all(math.isfinite(r) for r in ev["returns"])
+    assert ev["mean"] == pytest.approx(np.mean(ev["returns"])) and ev["iqm"] == pytest.approx(np.mean(ev["returns"]))
+    # deterministic policy, identical envs: both episodes are the same
+    assert ev["returns"][0] == pytest.approx(ev["returns"][1], rel=1e-6)
+    with av.open(str(video)) as c:
+        frame = next(c.decode(video=0)).to_ndarray(format="rgb24")
+        n_frames = c.streams.video[0].frames
+    assert frame.shape == (288, 2 * (192 + 7 * 64), 3)  # overview + 7 drone columns, 2x
+    assert frame.std() > 10  # not blank
+    assert n_frames in (0, 242)  # some containers do not store the count
 
 
 @pytest.mark.slow

@@ -177,3 +177,13 @@ def test_losses_jit_and_vmap():
     f = jax.jit(jax.vmap(lambda m, l: L.gaussian_kl(m, l, jnp.zeros_like(m), jnp.zeros_like(l))))
     out = f(jnp.ones((4, 3, 2)), jnp.zeros((4, 3, 2)))
     np.testing.assert_allclose(out, 1.0, rtol=1e-6)
+
+
+def test_iqm_is_the_25_percent_trimmed_mean():
+    from scipy.stats import trim_mean
+
+    from trvae_jax.evaluate import iqm
+
+    x = np.random.default_rng(0).normal(size=40)
+    assert iqm(x) == pytest.approx(trim_mean(x, 0.25))
+    assert iqm([1.0, 2.0, 3.0, 100.0]) == pytest.approx(2.5)

@@ -307,12 +307,33 @@ def render(
     Returns:
       ``Frames``; jit/vmap over scenes for batches of environments.
     """
+    eye, fwd, right, up = camera_basis(pos, quat, cfg)
+    return render_views(eye, fwd, right, up, pos, quat, lm_pos, lm_quat, cfg, shape)
+
+
+def look_at(eye: Array, target: Array) -> tuple[Array, Array, Array, Array]:
+    """Camera basis [V, 3] x 4 of V external cameras (world-z up hint), for ``render_views``."""
+    fwd = rot.normalize(target - eye)
+    ez = jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], eye.dtype), fwd.shape)
+    right = rot.normalize(rot.cross(fwd, ez))
+    return eye, fwd, right, rot.cross(right, fwd)
+
+
+def render_views(
+    eye: Array, fwd: Array, right: Array, up: Array,
+    pos: Array, quat: Array, lm_pos: Array | None = None, lm_quat: Array | None = None,
+    cfg: CameraConfig = CameraConfig(), shape: DroneShape = DRONE_SHAPE,
+) -> Frames:
+    """Frames of V cameras with bases [V, 3] of the scene of drones (pos, quat) and landmarks.
+
+    ``render`` puts one camera on every drone; evaluation videos use this with a chase or
+    overview camera (any resolution through ``cfg``).
+    """
     dtype = pos.dtype
     if lm_pos is None:
         lm_pos, lm_quat = jnp.zeros((0, 3), dtype), jnp.zeros((0, 4), dtype)
     n = pos.shape[0]
-    eye, fwd, right, up = camera_basis(pos, quat, cfg)
-    dirs4 = ray_directions(fwd, right, up, cfg)  # [A, H, W, 3]
+    dirs4 = ray_directions(fwd, right, up, cfg)  # [V, H, W, 3]
     dirs = tuple(dirs4[..., i] for i in range(3))
     origin = tuple(jnp.broadcast_to(eye[:, None, None, i], dirs[0].shape) for i in range(3))
 
