@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 from envs.maqc import camera
-from envs.maqc.rotation import quat_to_mat
 
 BLADE_HALF_THICKNESS = 1e-7
 

@@ -255,13 +255,6 @@ def _to_local(o, d, pos, quat):
     return tuple(_dot(cols[j], rel) for j in range(3)), tuple(_dot(cols[j], d) for j in range(3)), cols
 
 
-def _objects(pos, quat, lm_pos, lm_quat):
-    """Static list of (kind, index, pose) for every object in the scene."""
-    objs = [("drone", i, pos[i], quat[i]) for i in range(pos.shape[0])]
-    objs += [("landmark", k, lm_pos[k], lm_quat[k]) for k in range(lm_pos.shape[0])]
-    return objs
-
-
 def _primitives(kind, k, o, d, shape):
     return _drone(o, d, shape) if kind == "drone" else _landmark(k, o, d)
 

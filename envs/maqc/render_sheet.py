@@ -76,7 +76,6 @@ def main(argv=None) -> int:
         ap.error("--steps must be >= 0")
 
     import jax
-    import jax.numpy as jnp
 
     import envs
     from envs.maqc import camera
