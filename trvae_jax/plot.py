@@ -12,6 +12,7 @@ import argparse
 import json
 import os
 import sys
+import warnings
 from collections import defaultdict
 
 import numpy as np
@@ -41,7 +42,8 @@ def load(run_dir: str) -> dict:
 
 def _band(ax, x, ys, label):
     """Mean and std over runs/seeds (columns), ignoring iterations where nothing finished."""
-    with np.errstate(all="ignore"):
+    with warnings.catch_warnings():  # iterations where no episode finished are all-nan: skipped below
+        warnings.simplefilter("ignore", RuntimeWarning)
         mean, std = np.nanmean(ys, axis=1), np.nanstd(ys, axis=1)
     ok = np.isfinite(mean)
     (line,) = ax.plot(x[ok], mean[ok], label=label)
