@@ -183,9 +183,8 @@ def make_model(cfg: TrainConfig, action_dim: int) -> Model:
         pi_loss, pm = losses.ppo_actor_loss(logp, batch["log_prob"], adv, ent, clip_eps=pc.clip_eps, ent_coef=pc.ent_coef)
         v_loss, vm = losses.value_loss(v, batch["value"], batch["target"], clip_eps=pc.clip_eps, huber_delta=pc.huber_delta)
         total = pi_loss + pc.value_coef * v_loss + repr_loss
-        metrics = {**pm, **vm, **m, "repr_loss": repr_loss, "loss": total, "action_std": jnp.mean(std)}
-        metrics.pop("loss", None)
-        metrics["total_loss"] = total
+        m.pop("loss", None)  # the representation loss is reported as repr_loss
+        metrics = {**pm, **vm, **m, "repr_loss": repr_loss, "total_loss": total, "action_std": jnp.mean(std)}
         return total, metrics
 
     posterior = None

@@ -43,6 +43,12 @@ def default_run_dir(cfg: config_lib.TrainConfig) -> str:
     return os.path.join("runs", f"{cfg.task_name}-{cfg.agents}a-{cfg.variant}-{time.strftime('%Y%m%d-%H%M%S')}")
 
 
+def _seed_mean(x) -> float:
+    """Mean over seeds, ignoring seeds with nan (no finished episode); nan if all are."""
+    x = np.asarray(x, float)
+    return float(np.nanmean(x)) if np.isfinite(x).any() else float("nan")
+
+
 def _fmt(x: float) -> str:
     return "nan" if not math.isfinite(x) else (f"{x:.3g}" if abs(x) < 1e4 else f"{x:.3e}")
 
@@ -102,13 +108,11 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
                 row = {"iteration": it - per_chunk + j + 1, "env_steps": steps - (per_chunk - 1 - j) * cfg.steps_per_iteration,
                        "wall_s": time.perf_counter() - wall0}
                 for k, v in metrics.items():
-                    col = np.asarray(v)[:, j].astype(float)
-                    row[f"train/{k}"] = float(np.nanmean(col)) if np.isfinite(col).any() else float("nan")
+                    row[f"train/{k}"] = _seed_mean(np.asarray(v)[:, j])
                 row["train/episode_return_seeds"] = [float(x) for x in np.asarray(metrics["episode_return"])[:, j]]
                 row["perf/env_steps_per_s"] = cfg.steps_per_iteration * per_chunk * cfg.num_seeds / dt
                 f.write(json.dumps(row) + "\n")
-        last = {k: float(np.nanmean(np.asarray(v)[:, -1])) if np.isfinite(np.asarray(v)[:, -1]).any() else float("nan")
-                for k, v in metrics.items()}
+        last = {k: _seed_mean(np.asarray(v)[:, -1]) for k, v in metrics.items()}
         line = (f"it {it:5d}/{cfg.num_iterations}  steps {steps:,}  {cfg.steps_per_iteration * per_chunk * cfg.num_seeds / dt:,.0f} sps  "
                 f"return {_fmt(last['episode_return'])}  pi {_fmt(last['policy_loss'])}  v {_fmt(last['value_loss'])}")
         if "recon" in last:
