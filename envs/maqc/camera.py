@@ -167,25 +167,24 @@ def _safe_inv(d):
     return 1.0 / jnp.where(jnp.abs(d) < 1e-12, jnp.where(d < 0, -1e-12, 1e-12), d)
 
 
-def _box(o, d, centre, half):
-    """Axis-aligned box: slab test; the entry normal is the axis that set the entry."""
-    lo, hi, normal_sign = [], [], []
+def _box(o, d, centre, half, light):
+    """Axis-aligned box: slab test; n . l of the entry face (the axis that set the entry)."""
+    lo, hi, nl = [], [], []
     for i in range(3):
         inv = _safe_inv(d[i])
         t1 = (centre[i] - half[i] - o[i]) * inv
         t2 = (centre[i] + half[i] - o[i]) * inv
         lo.append(jnp.minimum(t1, t2))
         hi.append(jnp.maximum(t1, t2))
-        normal_sign.append(-jnp.sign(d[i]))
+        nl.append(-jnp.sign(d[i]) * light[i])
     t0 = jnp.maximum(jnp.maximum(lo[0], lo[1]), lo[2])
     t1 = jnp.minimum(jnp.minimum(hi[0], hi[1]), hi[2])
     hit = t0 <= t1
-    zero = jnp.zeros_like(t0)
-    normal = tuple(jnp.where(lo[i] == t0, normal_sign[i], zero) for i in range(3))
-    return jnp.where(hit, t0, _INF), jnp.where(hit, t1, -_INF), normal
+    ndl = jnp.where(lo[0] == t0, nl[0], jnp.where(lo[1] == t0, nl[1], nl[2]))
+    return jnp.where(hit, t0, _INF), jnp.where(hit, t1, -_INF), ndl
 
 
-def _ellipsoid(o, d, centre, radii):
+def _ellipsoid(o, d, centre, radii, light):
     """Ellipsoid (a sphere when the radii are equal): unit-sphere test in scaled coordinates."""
     oc = tuple((o[i] - centre[i]) / radii[i] for i in range(3))
     ds = tuple(d[i] / radii[i] for i in range(3))
@@ -197,80 +196,144 @@ def _ellipsoid(o, d, centre, radii):
     t0 = (-b - sq) / a
     t1 = (-b + sq) / a
     normal = tuple((oc[i] + t0 * ds[i]) / radii[i] for i in range(3))
-    return jnp.where(hit, t0, _INF), jnp.where(hit, t1, -_INF), normal
+    ndl = _dot(normal, light) * jax.lax.rsqrt(jnp.maximum(_dot(normal, normal), 1e-30))
+    return jnp.where(hit, t0, _INF), jnp.where(hit, t1, -_INF), ndl
 
 
-def _blade(o, d, blade):
-    """One two-blade propeller parked at a fixed angle: a zero-thickness bar in a z-plane."""
+def _blade(o, d, blade, light, mirrored=False):
+    """A two-blade propeller parked at a fixed angle: a zero-thickness bar in a z-plane.
+
+    ``mirrored`` also tests the bar's mirror image in x (a second propeller of the same height),
+    at no extra cost: one plane intersection, the hit point's |x| against one bar.
+    """
     cx, cy, cz, half_len, half_wid, angle = blade
     t = (cz - o[2]) * _safe_inv(d[2])
-    ax = o[0] + t * d[0] - cx
+    px = o[0] + t * d[0]
+    ax = (jnp.abs(px) if mirrored else px) - cx
     ay = o[1] + t * d[1] - cy
     c, s = np.cos(np.deg2rad(angle)), np.sin(np.deg2rad(angle))
     hit = (jnp.abs(c * ax + s * ay) <= half_len) & (jnp.abs(c * ay - s * ax) <= half_wid)
-    zero = jnp.zeros_like(t)
-    return jnp.where(hit, t, _INF), jnp.where(hit, t, -_INF), (zero, zero, -jnp.sign(d[2]))
+    return jnp.where(hit, t, _INF), jnp.where(hit, t, -_INF), -jnp.sign(d[2]) * light[2]
 
 
-def _turn_z(v, c, s):
-    """Rotate a vector about z by the angle with cosine c and sine s."""
-    return (c * v[0] - s * v[1], s * v[0] + c * v[1], v[2])
+def _blade_pairs(blades):
+    """Group the propellers into x-mirror pairs (each bar on one side of x = 0): [(blade, mirrored)]."""
+    out, left = [], list(blades)
+    while left:
+        b = left.pop(0)
+        cx, cy, cz, hl, hw, ang = b
+        a = np.deg2rad(ang)
+        one_side = abs(cx) > hl * abs(np.cos(a)) + hw * abs(np.sin(a))
+        twin = (-cx, cy, cz, hl, hw, -ang)
+        match = [j for j, o in enumerate(left) if np.allclose(o, twin)] if one_side else []
+        if match:
+            left.pop(match[0])
+            out.append((b if cx > 0 else twin, True))
+        else:
+            out.append((b, False))
+    return out
 
 
-def _drone(o, d, shape: DroneShape):
-    """The Crazyflie proxy in its body frame: body, arms, motor housings and propellers."""
-    parts = [_box(o, d, (0.0, 0.0, shape.body_z), shape.body_half)]
-    s = np.sqrt(0.5)
-    arm_half = (shape.arm_half_length, shape.arm_half_width, shape.arm_half_height)
-    for sign in (1.0, -1.0):  # the two diagonal bars of the X, in frames turned by +-45 deg
-        t0, t1, n = _box(_turn_z(o, s, -sign * s), _turn_z(d, s, -sign * s), (0.0, 0.0, shape.arm_z), arm_half)
-        parts.append((t0, t1, _turn_z(n, s, sign * s)))
+def _drone(o, d, shape: DroneShape, light):
+    """The Crazyflie proxy in its body frame: body, arms, motor housings and propellers.
+
+    Each part is (entry t, exit t, n . l); ``light`` is the light direction in the body frame.
+    """
+    parts = [_box(o, d, (0.0, 0.0, shape.body_z), shape.body_half, light)]
+    # The two diagonal bars of the X, both tested in the frame turned by -45 deg about z
+    # (u = (x + y) / sqrt 2, v = (y - x) / sqrt 2): one bar is long in u, the other in v.
+    s = float(np.sqrt(0.5))
+    turn = lambda v: (s * (v[0] + v[1]), s * (v[1] - v[0]), v[2])  # noqa: E731
+    o_t, d_t, l_t = turn(o), turn(d), turn(light)
+    length, width, height = shape.arm_half_length, shape.arm_half_width, shape.arm_half_height
+    for half in ((length, width, height), (width, length, height)):
+        parts.append(_box(o_t, d_t, (0.0, 0.0, shape.arm_z), half, l_t))
     for sx in (1.0, -1.0):
         for sy in (1.0, -1.0):
             centre = (sx * shape.motor_xy, sy * shape.motor_xy, shape.motor_z)
-            parts.append(_box(o, d, centre, shape.motor_half))
-    parts += [_blade(o, d, b) for b in shape.blades]
+            parts.append(_box(o, d, centre, shape.motor_half, light))
+    parts += [_blade(o, d, b, light, mirrored) for b, mirrored in _blade_pairs(shape.blades)]
     return parts
 
 
-def _landmark(k: int, o, d):
+def _landmark(k: int, o, d, light):
     """Primitives of landmark k (spec §5 order) in its body frame."""
     if k == 0:
-        return [_ellipsoid(o, d, (0.0, 0.0, 0.0), (SPHERE_R,) * 3)]
+        return [_ellipsoid(o, d, (0.0, 0.0, 0.0), (SPHERE_R,) * 3, light)]
     if k == 1:
-        return [_box(o, d, (0.0, 0.0, 0.0), (CUBE_HALF,) * 3)]
+        return [_box(o, d, (0.0, 0.0, 0.0), (CUBE_HALF,) * 3, light)]
     if k == 2:
-        return [_ellipsoid(o, d, DUCK_CENTRE, DUCK_RADII)]
-    return [_ellipsoid(o, d, c, (r,) * 3) for c, r in TEDDY_SPHERES]
+        return [_ellipsoid(o, d, DUCK_CENTRE, DUCK_RADII, light)]
+    return [_ellipsoid(o, d, c, (r,) * 3, light) for c, r in TEDDY_SPHERES]
 
 
 _LANDMARK_ALBEDO = (None, CUBE_RGB, DUCK_RGB, TEDDY_RGB)
 
 
 def _to_local(o, d, pos, quat):
-    """A ray into a body frame, R^T (o - p) and R^T d, plus R's columns for normals back out."""
+    """A ray into a body frame, R^T (o - p) and R^T d, plus R's columns (world -> body)."""
     r = rot.quat_to_mat(quat)  # [3, 3]
     cols = tuple((r[0, j], r[1, j], r[2, j]) for j in range(3))
     rel = tuple(o[i] - pos[i] for i in range(3))
     return tuple(_dot(cols[j], rel) for j in range(3)), tuple(_dot(cols[j], d) for j in range(3)), cols
 
 
-def _primitives(kind, k, o, d, shape):
-    return _drone(o, d, shape) if kind == "drone" else _landmark(k, o, d)
+def _primitives(kind, k, o, d, shape, light):
+    return _drone(o, d, shape, light) if kind == "drone" else _landmark(k, o, d, light)
+
+
+def _light_in(cols):
+    """The light direction in a body frame (scalars): R^T l."""
+    return tuple(_dot(cols[j], tuple(float(x) for x in LIGHT_DIR)) for j in range(3))
+
+
+def _nearest(parts, near):
+    """The nearest visible surface of one object along each ray: (depth, n . l) per pixel.
+
+    ``n . l`` is taken in the body frame (the light turned in: 3 scalars per object), so no
+    normal is ever rotated per pixel.
+    """
+    z = ndl = None
+    for t0, t1, nl in parts:
+        t = jnp.where(t0 >= near, t0, jnp.where(t1 >= near, t1, _INF))
+        if z is None:
+            z, ndl = t, nl
+        else:
+            closer = t < z
+            z, ndl = jnp.where(closer, t, z), jnp.where(closer, nl, ndl)
+    return z, ndl
+
+
+def _sphere_checker(hit):
+    """The sphere landmark's black squares: floor(4 atan2(y, x) / pi) + floor(4 asin(z / r) / pi) even.
+
+    The octant of the longitude and the band of the latitude come from comparisons (no
+    transcendentals): the same squares as the formula, up to rounding on their borders.
+    """
+    x, y, z = hit
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    # u = floor(4 atan2(y, x) / pi) in -4..3
+    u_pos = jnp.where(x >= 0, jnp.where(ay < ax, 0, 1), jnp.where(ay > ax, 2, 3))
+    u_neg = jnp.where(x >= 0, jnp.where(ay <= ax, -1, -2), jnp.where(ay >= ax, -3, -4))
+    u = jnp.where(y >= 0, u_pos, u_neg)
+    s = z / SPHERE_R
+    c45 = float(np.sqrt(0.5))
+    v = jnp.where(s >= c45, 1, jnp.where(s >= 0, 0, jnp.where(s >= -c45, -1, -2)))
+    return (u + v) % 2 == 0
 
 
 def _shadowed(points, pos, quat, lm_pos, lm_quat, shape):
     """True where the ray from a point towards the light hits any object.
 
-    The drones are tested in a ``lax.scan``: that makes XLA materialise the points once instead
-    of fusing the whole primary pass into every shadow test (measured 17x slower on CPU).
+    The light direction is the same for every pixel, so in each body frame it is 3 scalars and
+    the slab tests divide by constants. The drones are tested in a ``lax.scan`` (one compiled
+    body whatever N is; unrolled, XLA fuses the whole primary pass into every test).
     """
-    light = tuple(jnp.full_like(points[0], LIGHT_DIR[i]) for i in range(3))
-
     def blocked_by(kind, k, p, q):
-        o, d, _ = _to_local(points, light, p, q)
+        o, _, cols = _to_local(points, (0.0, 0.0, 0.0), p, q)
+        d = _light_in(cols)
         hit = jnp.zeros(points[0].shape, bool)
-        for t0, t1, _ in _primitives(kind, k, o, d, shape):
+        for t0, t1, _ in _primitives(kind, k, o, d, shape, d):
             hit |= (t1 > 1e-4) & (t0 <= t1)
         return hit
 
@@ -312,6 +375,11 @@ def look_at(eye: Array, target: Array) -> tuple[Array, Array, Array, Array]:
     return eye, fwd, right, rot.cross(right, fwd)
 
 
+# Per-pixel surface codes carried through the scan: seg + 1 (0 sky, 1 ground, 2.. objects), plus
+# BLACK for the dark squares of the sphere landmark.
+_BLACK = 1 << 16
+
+
 def render_views(
     eye: Array, fwd: Array, right: Array, up: Array,
     pos: Array, quat: Array, lm_pos: Array | None = None, lm_quat: Array | None = None,
@@ -321,50 +389,54 @@ def render_views(
 
     ``render`` puts one camera on every drone; evaluation videos use this with a chase or
     overview camera (any resolution through ``cfg``).
+
+    Memory traffic is kept to three per-pixel arrays carried over the objects (depth, n . l and a
+    surface code); the rays themselves are recomputed from the [V, 3] bases wherever they are
+    needed, which XLA fuses into the kernels instead of reading six full-size arrays per object.
     """
     dtype = pos.dtype
     if lm_pos is None:
         lm_pos, lm_quat = jnp.zeros((0, 3), dtype), jnp.zeros((0, 4), dtype)
     n = pos.shape[0]
-    dirs4 = ray_directions(fwd, right, up, cfg)  # [V, H, W, 3]
-    dirs = tuple(dirs4[..., i] for i in range(3))
-    origin = tuple(jnp.broadcast_to(eye[:, None, None, i], dirs[0].shape) for i in range(3))
+    near, far = cfg.near, cfg.far
 
+    def rays():
+        dirs4 = ray_directions(fwd, right, up, cfg)  # [V, H, W, 3]
+        dirs = tuple(dirs4[..., i] for i in range(3))
+        origin = tuple(jnp.broadcast_to(eye[:, None, None, i], dirs[0].shape) for i in range(3))
+        return origin, dirs, dirs4
+
+    origin, dirs, dirs4 = rays()
     z, xy = ground_hit(eye, dirs4)
-    z = jnp.where(z <= cfg.far, z, _INF)
-    zero = jnp.zeros_like(z)
-    hits = (z, zero, zero, jnp.ones_like(z), jnp.where(jnp.isfinite(z), 0, -1), jnp.zeros(z.shape, bool))
+    z = jnp.where(z <= far, z, _INF)
+    code = jnp.where(jnp.isfinite(z), 1, 0).astype(jnp.int32)
+    ndl = jnp.full_like(z, float(LIGHT_DIR[2]))  # ground normal (0, 0, 1)
 
-    def closest(hits, obj_id, o, d, cols, parts, sphere=False):
-        """Keep the nearest visible surface: (depth, normal xyz, segmentation id, checker)."""
-        z, nx, ny, nz, seg, checker = hits
-        for t0, t1, n_loc in parts:
-            t = jnp.where(t0 >= cfg.near, t0, jnp.where(t1 >= cfg.near, t1, _INF))
-            closer = (t < z) & (t <= cfg.far)
-            z = jnp.where(closer, t, z)
-            n_w = [cols[0][i] * n_loc[0] + cols[1][i] * n_loc[1] + cols[2][i] * n_loc[2] for i in range(3)]
-            nx, ny, nz = (jnp.where(closer, n_w[i], v) for i, v in enumerate((nx, ny, nz)))
-            seg = jnp.where(closer, obj_id, seg)
-            if sphere:  # the sphere landmark's black and white checker texture
-                hit = tuple(o[i] + t * d[i] for i in range(3))
-                u = jnp.floor(4.0 * jnp.arctan2(hit[1], hit[0]) / np.pi)
-                v = jnp.floor(4.0 * jnp.arcsin(jnp.clip(hit[2] / SPHERE_R, -1.0, 1.0)) / np.pi)
-                checker = jnp.where(closer, (u + v).astype(jnp.int32) % 2 == 0, checker)
-        return z, nx, ny, nz, seg, checker
+    def merge(carry, obj_z, obj_ndl, obj_code):
+        z, ndl, code = carry
+        closer = (obj_z < z) & (obj_z <= far)
+        return jnp.where(closer, obj_z, z), jnp.where(closer, obj_ndl, ndl), jnp.where(closer, obj_code, code)
 
-    # Drones in a scan (one compiled body whatever N is; unrolled, XLA re-evaluates the select
-    # chain per consumer and compile time explodes: 5 min for N = 16), landmarks unrolled.
-    def drone(hits, x):
+    def drone(carry, x):
         i, p, q = x
-        o, d, cols = _to_local(origin, dirs, p, q)
-        return closest(hits, i + 1, o, d, cols, _drone(o, d, shape)), None
+        o_w, d_w, _ = rays()
+        o, d, cols = _to_local(o_w, d_w, p, q)
+        dz, dndl = _nearest(_drone(o, d, shape, _light_in(cols)), near)
+        return merge(carry, dz, dndl, i + 2), None
 
-    hits, _ = jax.lax.scan(drone, hits, (jnp.arange(n), pos, quat))
+    carry, _ = jax.lax.scan(drone, (z, ndl, code), (jnp.arange(n, dtype=jnp.int32), pos, quat))
     for k in range(lm_pos.shape[0]):
         o, d, cols = _to_local(origin, dirs, lm_pos[k], lm_quat[k])
-        hits = closest(hits, n + 1 + k, o, d, cols, _landmark(k, o, d), sphere=k == 0)
-    z, nx, ny, nz, seg, checker = hits
-    normal = (nx, ny, nz)
+        lz, lndl = _nearest(_landmark(k, o, d, _light_in(cols)), near)
+        lcode = jnp.int32(n + 2 + k)
+        if k == 0:  # the checker texture, from the hit point in the sphere's frame
+            hit = tuple(o[i] + lz * d[i] for i in range(3))
+            lcode = jnp.where(_sphere_checker(hit), lcode + _BLACK, lcode)
+        carry = merge(carry, lz, lndl, lcode)
+    z, ndl, code = carry
+    seg = (code & (_BLACK - 1)) - 1
+    black = code >= _BLACK
+
     # albedo from the segmentation id: drones grey, then sphere (white/black), cube, duck, teddy
     is_drone = (seg >= 1) & (seg <= n)
     albedo = []
@@ -378,8 +450,11 @@ def render_views(
     hit_any = jnp.isfinite(z)
     ground = seg == 0
     if cfg.shadows:
-        zh = jnp.where(hit_any, z, 0.0)
-        points = tuple(origin[i] + zh * dirs[i] + 1e-4 * normal[i] for i in range(3))
+        # Shadow rays start just off the surface: 1e-4 above the ground, 1e-4 back along the
+        # view ray on objects (outside them, as the surface faces the camera).
+        zh = jnp.where(hit_any, jnp.where(ground, z, z - 1e-4), 0.0)
+        points = tuple(origin[i] + zh * dirs[i] for i in range(3))
+        points = (points[0], points[1], points[2] + jnp.where(ground, 1e-4, 0.0))
         shadow = _shadowed(points, pos, quat, lm_pos, lm_quat, shape) & hit_any
     else:
         shadow = jnp.zeros(z.shape, bool)
@@ -388,11 +463,9 @@ def render_views(
     # [..., 4] bytes: a stack/concatenate over channels made XLA re-evaluate the whole scene per
     # channel inside one fusion (measured 30x slower on CPU).
     odd = (jnp.floor(xy[..., 0]) + jnp.floor(xy[..., 1])).astype(jnp.int32) % 2 == 1
-    norm = jnp.sqrt(_dot(normal, normal))
-    n_dot_l = jnp.maximum(_dot(normal, tuple(float(x) for x in LIGHT_DIR)) / jnp.where(norm > 0, norm, 1.0), 0.0)
-    diffuse = jnp.where((seg >= 1) & (seg <= n), shape.diffuse, DIFFUSE)
+    n_dot_l = jnp.maximum(ndl, 0.0)
+    diffuse = jnp.where(is_drone, shape.diffuse, DIFFUSE)
     light = AMBIENT + diffuse * n_dot_l * jnp.where(shadow, SHADOW_DIFFUSE, 1.0)
-    black = checker & (seg == n + 1)
     zb = depth_buffer(z, cfg)
     packed = depth_code(zb).astype(jnp.uint32) << 24
     for i in range(3):
