@@ -64,7 +64,7 @@ def bench_camera(num_envs, n, batches, repeats, shadows=True):
 
 def bench_env(num_envs, n, steps, repeats):
     env = envs.make("flock", n, "PID", auto_reset=True)
-    step = jax.vmap(env.step)
+    step = env.step_batch
 
     def run(s):
         def body(s, k):

@@ -106,7 +106,7 @@ def _make_vector_env_class():
             self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
             self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
             self._reset = jax.jit(jax.vmap(self.env.reset))
-            self._step = jax.jit(jax.vmap(self.env.step))
+            self._step = jax.jit(self.env.step_batch)
             self._state = None
             self._key = _seed_key(None)
 

@@ -90,7 +90,15 @@ class AutoReset:
         return self.env.reset(key)
 
     def step(self, state: EnvState, action: Array) -> EnvState:
-        state = self.env.step(state, action)
+        return self._reset_if_done(self.env.step(state, action))
+
+    def step_batch(self, states: EnvState, actions: Array, axis_name: str | None = None) -> EnvState:
+        """``vmap(step)`` over a leading env axis (see the wrapped env's ``step_batch``)."""
+        batch = getattr(self.env, "step_batch", None)
+        states = batch(states, actions, axis_name) if batch else jax.vmap(self.env.step)(states, actions)
+        return jax.vmap(self._reset_if_done)(states)
+
+    def _reset_if_done(self, state: EnvState) -> EnvState:
         ep = state.episode
         ret = ep.ret + state.reward[0]
         length = ep.length + 1

@@ -106,3 +106,32 @@ def test_vmap_over_envs_equals_one_by_one():
     for e in range(2):
         one = jax.jit(camera.render)(batch[e], quat)
         np.testing.assert_array_equal(np.asarray(many.rgba[e]), np.asarray(one.rgba))
+
+
+def test_step_batch_equals_vmap_step_in_and_out_of_phase():
+    """The batch render hold: same states (noise included) as vmap(step), in phase or not."""
+    env = envs.make("flock", 2, "PID", auto_reset=True, obs_noise="agent", obs_noise_std=(10.0, 3.0))
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), 3))
+    s = s.replace(step=jnp.array([0, 0, 1], jnp.int32))  # env 2 out of phase
+    a = 0.5 * jax.random.normal(jax.random.PRNGKey(2), (5, 3, 2, 3))
+    batch, single = jax.jit(env.step_batch), jax.jit(jax.vmap(env.step))
+    sb = sv = s
+    for t in range(5):
+        sb, sv = batch(sb, a[t]), single(sv, a[t])
+        for x, y in zip(jax.tree.leaves(sb), jax.tree.leaves(sv)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert int(sb.step[0]) == 5 and bool((sb.frame[0] != s.frame[0]).any())
+    # The render sits in a real branch (skipped on hold steps); vmap(step) has none (a select).
+    assert "conditional" not in single.lower(s, a[0]).compile().as_text()
+    assert "conditional" in jax.jit(env.step_batch).lower(s, a[0]).compile().as_text()
+
+
+def test_step_batch_branch_survives_an_outer_named_vmap():
+    env = envs.make("flock", 2, "PID")
+    s = jax.jit(jax.vmap(jax.vmap(env.reset)))(jax.random.split(jax.random.PRNGKey(1), (2, 3)))
+    a = jnp.zeros((2, 3, 2, 3))
+    fn = jax.vmap(lambda st, ac: env.step_batch(st, ac, "seed"), axis_name="seed")
+    assert "conditional" in jax.jit(fn).lower(s, a).compile().as_text()
+    out = jax.jit(fn)(s, a)
+    ref = jax.jit(jax.vmap(jax.vmap(env.step)))(s, a)
+    np.testing.assert_array_equal(np.asarray(out.obs.pixels), np.asarray(ref.obs.pixels))

@@ -38,7 +38,7 @@ def rollout(act, env, episodes: int, seed: int = 0, keep_poses: bool = False):
         def step(carry, _):
             s, ret, alive = carry
             a = act(s.obs)
-            s = jax.vmap(env.step)(s, a)
+            s = env.step_batch(s, a)
             ret = ret + alive * s.reward[:, 0]
             alive = alive * (1.0 - s.done.astype(jnp.float32))
             rec = None

@@ -23,6 +23,8 @@ from trvae_jax import losses
 from trvae_jax.config import TrainConfig, validate
 from trvae_jax.model import Model, make_model
 
+SEED_AXIS = "seed"  # the vmapped seed axis: the env's render decision is taken over it too
+
 
 @struct.dataclass
 class TrainState:
@@ -109,7 +111,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
             s = carry
             obs = s.obs
             action, logp, value = model.act(params, obs, k)
-            s2 = jax.vmap(env.step)(s, action)
+            s2 = env.step_batch(s, action, SEED_AXIS)
             out = dict(obs=_obs_batch(obs), action=action, log_prob=logp, value=value,
                        reward=s2.reward[:, 0], done=s2.done,
                        ep_ret=jnp.where(s2.done, s2.episode.last_ret, 0.0))
@@ -189,7 +191,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         def step(carry, k):
             s, ret, alive = carry
             action, _, _ = model.act(params, s.obs, k, deterministic=True)
-            s = jax.vmap(eval_env.step)(s, action)
+            s = eval_env.step_batch(s, action, SEED_AXIS)
             ret = ret + alive * s.reward[:, 0]
             return (s, ret, alive * (1.0 - s.done.astype(jnp.float32))), None
 
@@ -197,8 +199,8 @@ def make_train(cfg: TrainConfig) -> Trainer:
         (_, ret, _), _ = jax.lax.scan(step, init, jax.random.split(k_act, episode_len))
         return ret
 
-    chunk = jax.jit(jax.vmap(chunk_one), donate_argnums=0)
-    evaluate = jax.jit(jax.vmap(evaluate_one))
+    chunk = jax.jit(jax.vmap(chunk_one, axis_name=SEED_AXIS), donate_argnums=0)
+    evaluate = jax.jit(jax.vmap(evaluate_one, axis_name=SEED_AXIS))
     init_seeds = jax.jit(jax.vmap(init))
     return Trainer(cfg, env, model, init, chunk, evaluate, init_seeds)
 

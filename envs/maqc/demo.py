@@ -40,7 +40,7 @@ def main(argv=None) -> int:
 
         def body(s, key):
             a = 0.5 * jax.random.uniform(key, (e, n, k), minval=-1.0, maxval=1.0)
-            s = jax.vmap(env.step)(s, a)
+            s = env.step_batch(s, a)
             return s, (s.reward[:, 0], s.contact.any(-1))
 
         return jax.lax.scan(body, s, jax.random.split(k1, args.steps))

@@ -192,15 +192,46 @@ class MAQCEnv:
     # -- step -----------------------------------------------------------------------------------
     def step(self, state: EnvState, action: Array) -> EnvState:
         """Apply one action [A, k]: action layer once, then 5 physics steps (48 Hz control)."""
-        want = (self.num_agents, self.action_size)
-        if tuple(action.shape) != want:
-            raise ValueError(
-                f"action has shape {tuple(action.shape)}; MAQC {self.cfg.action!r} with "
-                f"num_agents={self.num_agents} expects {want} (agents, action size)"
-            )
+        self._check_action(action, 0)
         # Geometry and dynamics at full float32 precision on GPU (mjx-platform.md §8).
         with jax.default_matmul_precision("highest"):
-            return self._step(state, action.astype(self.dtype))
+            return self._step(state, action.astype(self.dtype), render=True)[0]
+
+    def step_batch(self, states: EnvState, actions: Array, axis_name: str | None = None) -> EnvState:
+        """``vmap(step)`` over a leading env axis, with the render hold decided for the batch.
+
+        Under ``vmap`` the per-env hold's ``lax.cond`` becomes a select, so every step would
+        render. Here the camera runs only on steps where some env needs a new frame (all of them
+        while the envs are in phase, as after a common reset), and each env keeps or replaces its
+        frame as ``step`` would: the result equals ``vmap(step)``. ``axis_name`` names an outer
+        ``vmap`` axis (e.g. seeds) to take the decision over as well, so it stays a branch.
+        """
+        self._check_action(actions, 1)
+        if not self.vision or self.cfg.render_every == 1:
+            return jax.vmap(self.step)(states, actions)
+        with jax.default_matmul_precision("highest"):
+            s, subs = jax.vmap(lambda st, a: self._step(st, a, render=False))(states, actions.astype(self.dtype))
+            fresh = (states.step % self.cfg.render_every) == 0  # [E]
+            need = jnp.any(fresh).astype(jnp.int32)
+            if axis_name is not None:
+                need = jax.lax.psum(need, axis_name)
+
+            def new_frames():
+                frames = jax.vmap(self.render)(s.drones, s.data)
+                keep = fresh.reshape(fresh.shape + (1,) * (frames.ndim - 1))
+                return jnp.where(keep, frames, states.frame)
+
+            frame = jax.lax.cond(need > 0, new_frames, lambda: states.frame)
+            obs = jax.vmap(self._observe)(s.drones, frame, subs)
+        return s.replace(frame=frame, obs=obs)
+
+    def _check_action(self, action: Array, batch_dims: int) -> None:
+        want = (self.num_agents, self.action_size)
+        if tuple(action.shape[batch_dims:]) != want or action.ndim != batch_dims + 2:
+            raise ValueError(
+                f"action has shape {tuple(action.shape)}; MAQC {self.cfg.action!r} with "
+                f"num_agents={self.num_agents} expects {'(envs, ) + ' if batch_dims else ''}{want} (agents, action size)"
+            )
 
     def action_to_rpm(self, state: EnvState, action: Array):
         """The action layer: (new PID state, RPM [A, 4])."""
@@ -236,7 +267,11 @@ class MAQCEnv:
         contact = dynamics.contact_flags(data, self._geom_drone, self.num_agents)
         return drones, data, contact
 
-    def _step(self, state: EnvState, action: Array) -> EnvState:
+    def _step(self, state: EnvState, action: Array, render: bool) -> tuple[EnvState, Array]:
+        """One env step; with ``render=False`` the frame is held (``step_batch`` renders).
+
+        Returns the new state and the key of this step's observation noise.
+        """
         c = self.c
         ctrl, rpm = self.action_to_rpm(state, action)
 
@@ -258,15 +293,16 @@ class MAQCEnv:
 
         frame, key = state.frame, state.key
         if self.vision:
-            fresh = (state.step % self.cfg.render_every) == 0  # new frames on steps 1, 1+k, ...
-            frame = jax.lax.cond(fresh, lambda: self.render(drones, data), lambda: state.frame)
+            if render:
+                fresh = (state.step % self.cfg.render_every) == 0  # new frames on steps 1, 1+k, ...
+                frame = jax.lax.cond(fresh, lambda: self.render(drones, data), lambda: state.frame)
             key, sub = jax.random.split(key)
         else:
             sub = key
         agent_reward = tasks.agent_rewards(self.cfg.task, drones.pos, self.cfg.reward_form)
         team = jnp.sum(agent_reward)
         time_up = tasks.is_done(state.step * c.aggr_phy_steps, c)
-        return state.replace(
+        new = state.replace(
             drones=drones,
             ctrl=ctrl,
             data=data,
@@ -281,6 +317,7 @@ class MAQCEnv:
             contact=contact,
             step=state.step + 1,
         )
+        return new, sub
 
     def landmark_poses(self, state: EnvState) -> tuple[Array, Array]:
         """Landmark body poses of ``state`` (see ``landmark_poses_of``)."""
