@@ -93,6 +93,15 @@ def make_train(cfg: TrainConfig) -> Trainer:
     e, t, n = pc.num_envs, pc.num_steps, cfg.agents
     m_pairs = pc.minibatch_pairs
     has_encoder = "encoder" in model.groups
+    # Seeds are a vmap axis (named, so the env's render decision is taken over all seeds); one
+    # seed runs unbatched, with the seed axis added back: no batching rules in its program.
+    seed_axis = SEED_AXIS if cfg.num_seeds > 1 else None
+
+    def over_seeds(fn):
+        if seed_axis is not None:
+            return jax.vmap(fn, axis_name=seed_axis)
+        squeeze = lambda tree: jax.tree.map(lambda x: x[0], tree)  # noqa: E731
+        return lambda *args: jax.tree.map(lambda x: x[None], fn(*map(squeeze, args)))
 
     def init(key) -> RunnerState:
         k_params, k_env, k_run = jax.random.split(key, 3)
@@ -111,7 +120,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
             s = carry
             obs = s.obs
             action, logp, value = model.act(params, obs, k)
-            s2 = env.step_batch(s, action, SEED_AXIS)
+            s2 = env.step_batch(s, action, seed_axis)
             out = dict(obs=_obs_batch(obs), action=action, log_prob=logp, value=value,
                        reward=s2.reward[:, 0], done=s2.done,
                        ep_ret=jnp.where(s2.done, s2.episode.last_ret, 0.0))
@@ -191,7 +200,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         def step(carry, k):
             s, ret, alive = carry
             action, _, _ = model.act(params, s.obs, k, deterministic=True)
-            s = eval_env.step_batch(s, action, SEED_AXIS)
+            s = eval_env.step_batch(s, action, seed_axis)
             ret = ret + alive * s.reward[:, 0]
             return (s, ret, alive * (1.0 - s.done.astype(jnp.float32))), None
 
@@ -199,8 +208,8 @@ def make_train(cfg: TrainConfig) -> Trainer:
         (_, ret, _), _ = jax.lax.scan(step, init, jax.random.split(k_act, episode_len))
         return ret
 
-    chunk = jax.jit(jax.vmap(chunk_one, axis_name=SEED_AXIS), donate_argnums=0)
-    evaluate = jax.jit(jax.vmap(evaluate_one, axis_name=SEED_AXIS))
+    chunk = jax.jit(over_seeds(chunk_one), donate_argnums=0)
+    evaluate = jax.jit(over_seeds(evaluate_one))
     init_seeds = jax.jit(jax.vmap(init))
     return Trainer(cfg, env, model, init, chunk, evaluate, init_seeds)
 
