@@ -31,6 +31,7 @@ def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
     ap.add_argument("--obs-noise-std", default="10", help="comma-separated sigmas (one for shared, one per agent)")
     ap.add_argument("--iters-per-chunk", type=int, default=None, help="iterations per compiled chunk / console line")
     ap.add_argument("--eval-every", type=int, default=None, help="deterministic evaluation every k iterations (0: never)")
+    ap.add_argument("--tensorboard", action="store_true", help="also write TensorBoard events to <run-dir>/tb")
     ap.add_argument("--run-dir", default=None, help="default: runs/<task>-<agents>a-<variant>-<time>")
     ap.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --run-dir")
     return ap.parse_args(argv), ap
@@ -50,6 +51,8 @@ def main(argv=None) -> int:
     ppo = {k: v for k, v in dict(num_envs=args.num_envs, num_steps=args.num_steps, ppo_epoch=args.ppo_epoch,
                                   num_mini_batch=args.num_mini_batch).items() if v is not None}
     log = {k: v for k, v in dict(iters_per_chunk=args.iters_per_chunk, eval_every=args.eval_every).items() if v is not None}
+    if args.tensorboard:
+        log["tensorboard"] = True
     over = dict(task=args.task.replace("-", "_"), agents=args.agents, action=args.action.upper(), variant=args.variant,
                 seed=args.seed, num_seeds=args.num_seeds, obs_noise=args.obs_noise, obs_noise_std=std)
     if args.total_steps is not None:

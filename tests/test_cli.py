@@ -39,7 +39,7 @@ def _check_run_dir(run_dir: Path, variant: str):
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("smoke") / "run"
-    p = _train("--task", "flock", "--agents", "7", "--preset", "cpu-smoke", "--run-dir", str(run_dir))
+    p = _train("--task", "flock", "--agents", "7", "--preset", "cpu-smoke", "--run-dir", str(run_dir), "--tensorboard")
     return run_dir, p
 
 
@@ -49,6 +49,36 @@ def test_cpu_smoke_trvae_flock_7_agents(smoke_run):
     assert math.isfinite(_finite_return(p.stdout)), p.stdout
     assert "compiled the training chunk" in p.stdout
     _check_run_dir(run_dir, "trvae")
+
+
+def _tensorboard_scalars(folder: Path) -> dict:
+    """{tag: [(step, value)]} read straight from the TFRecord event files (no TensorBoard needed)."""
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    out: dict = {}
+    for path in sorted(folder.glob("events.out.tfevents.*")):
+        data = path.read_bytes()
+        i = 0
+        while i < len(data):
+            (n,) = struct.unpack("<Q", data[i:i + 8])
+            event = event_pb2.Event.FromString(data[i + 12:i + 12 + n])
+            i += 12 + n + 4
+            for v in event.summary.value:
+                out.setdefault(v.tag, []).append((event.step, v.simple_value))
+    return out
+
+
+def test_tensorboard_events_hold_the_logged_metrics(smoke_run):
+    run_dir, p = smoke_run
+    assert p.returncode == 0, p.stderr[-3000:]
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    tb = _tensorboard_scalars(run_dir / "tb")
+    for tag in ("train/value_loss", "train/posterior_loss", "eval/return"):
+        want = [(r["env_steps"], r[tag]) for r in rows if tag in r and math.isfinite(r[tag])]
+        assert want and [s for s, _ in tb[tag]] == [s for s, _ in want], tag
+        assert [v for _, v in tb[tag]] == pytest.approx([v for _, v in want], rel=1e-6), tag
 
 
 def test_evaluate_writes_eval_json_and_a_video(smoke_run):

@@ -80,6 +80,8 @@ class LogConfig:
     eval_episodes: int = 10
     checkpoint_every: int = 10
     """Save a resume checkpoint every k chunks (and always at the end); 0 = only at the end."""
+    tensorboard: bool = False
+    """Also write TensorBoard event files (``run_dir/tb``, through tensorboardX) with every metric."""
 
 
 @dataclasses.dataclass(frozen=True)

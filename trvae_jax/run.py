@@ -2,7 +2,7 @@
 
 ``run(cfg, run_dir, resume=False)`` writes ``config.json`` (resolved config, versions, git hash),
 ``metrics.jsonl`` (one line per iteration, namespaced keys, mean over seeds plus per-seed
-returns), resume checkpoints and the policy export, and prints one console line per chunk.
+returns), optional TensorBoard events (``tb/``), resume checkpoints and the policy export, and prints one console line per chunk.
 """
 
 from __future__ import annotations
@@ -53,6 +53,30 @@ def _fmt(x: float) -> str:
     return "nan" if not math.isfinite(x) else (f"{x:.3g}" if abs(x) < 1e4 else f"{x:.3e}")
 
 
+class _Board:
+    """TensorBoard scalars (tensorboardX), x axis = env steps per seed; a no-op when off."""
+
+    def __init__(self, run_dir: str, enabled: bool):
+        self.writer = None
+        if enabled:
+            try:
+                from tensorboardX import SummaryWriter
+            except ImportError as e:
+                raise config_lib.ConfigError("log.tensorboard needs tensorboardX: pip install tensorboardX") from e
+            self.writer = SummaryWriter(os.path.join(run_dir, "tb"))
+
+    def scalars(self, row: dict) -> None:
+        if self.writer is None:
+            return
+        for k, v in row.items():
+            if k not in ("iteration", "env_steps") and isinstance(v, (int, float)) and math.isfinite(v):
+                self.writer.add_scalar(k, v, global_step=row["env_steps"])
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
 def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = False, quiet: bool = False) -> dict:
     """Train ``cfg``; returns a summary dict (final metrics, eval returns, timings)."""
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
@@ -81,6 +105,7 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
     if not resume and os.path.exists(metrics_path):
         os.remove(metrics_path)
     per_chunk = cfg.log.iters_per_chunk
+    board = _Board(run_dir, cfg.log.tensorboard)
     eval_keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 10_000), cfg.num_seeds)
 
     t0 = time.perf_counter()
@@ -112,6 +137,7 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
                 row["train/episode_return_seeds"] = [float(x) for x in np.asarray(metrics["episode_return"])[:, j]]
                 row["perf/env_steps_per_s"] = cfg.steps_per_iteration * per_chunk * cfg.num_seeds / dt
                 f.write(json.dumps(row) + "\n")
+                board.scalars(row)
         last = {k: _seed_mean(np.asarray(v)[:, -1]) for k, v in metrics.items()}
         line = (f"it {it:5d}/{cfg.num_iterations}  steps {steps:,}  {cfg.steps_per_iteration * per_chunk * cfg.num_seeds / dt:,.0f} sps  "
                 f"return {_fmt(last['episode_return'])}  pi {_fmt(last['policy_loss'])}  v {_fmt(last['value_loss'])}")
@@ -128,14 +154,17 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
             te = time.perf_counter()
             ret = np.asarray(jax.device_get(trainer.evaluate(runner.train.params, eval_keys)))  # [K, episodes]
             eval_ret = ret.mean(axis=1)
+            row = {"iteration": it, "env_steps": steps, "eval/return": float(ret.mean()),
+                   "eval/return_seeds": eval_ret.tolist(), "eval/seconds": time.perf_counter() - te}
             with open(metrics_path, "a") as f:
-                f.write(json.dumps({"iteration": it, "env_steps": steps, "eval/return": float(ret.mean()),
-                                    "eval/return_seeds": eval_ret.tolist(), "eval/seconds": time.perf_counter() - te}) + "\n")
+                f.write(json.dumps(row) + "\n")
+            board.scalars(row)
             say(f"  eval: deterministic return {_fmt(float(ret.mean()))} over {cfg.log.eval_episodes} episodes x {cfg.num_seeds} seed(s)")
         if done or (cfg.log.checkpoint_every and chunk_i % cfg.log.checkpoint_every == 0):
             ckpt.save(run_dir, runner, cfg)
             ckpt.export_policy(run_dir, runner.train.params, cfg, trainer.env.action_size)
 
+    board.close()
     summary.update(last=last, eval_return=None if eval_ret is None else eval_ret.tolist(),
                    train_s=time.perf_counter() - wall0, iterations=it, runner=runner)
     if chunk_times:
