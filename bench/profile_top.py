@@ -1,0 +1,138 @@
+"""Where the GPU time goes: the top device kernels of one compiled call, from a JAX profiler trace.
+
+Runs one warm call of a workload under ``jax.profiler.trace(..., create_perfetto_trace=True)``
+and sums the device-side events of the trace by kernel name (no TensorBoard needed):
+
+* ``camera``: ``camera.render`` on E scenes of N drones (random poses, landmarks, shadows);
+* ``env``: ``--steps`` vision env steps (``step_batch``, PID, render hold) over E envs;
+* ``rollout``: the trainer's rollout step (policy + vision env) over E envs;
+* ``learner``: one TRVAE minibatch gradient step + optimiser update (``--pairs`` x N images).
+
+    python bench/profile_top.py camera --envs 8192
+    python bench/profile_top.py rollout --envs 20 --steps 50
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import re
+import sys
+import tempfile
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
+
+import envs  # noqa: E402
+from envs.maqc import camera, rotation as rot  # noqa: E402
+from envs.maqc.constants import LANDMARK_INIT_POS  # noqa: E402
+from trvae_jax import config  # noqa: E402
+from trvae_jax.model import make_model  # noqa: E402
+from trvae_jax.trainer import make_optimizer  # noqa: E402
+
+
+def workload(what, e, n, steps, pairs):
+    """(jitted fn, args) of one call of the workload."""
+    if what == "camera":
+        lm_pos = jnp.asarray(LANDMARK_INIT_POS, jnp.float32)
+        lm_quat = jnp.tile(jnp.asarray([0.0, 0.0, 0.0, 1.0]), (4, 1))
+        k1, k2 = jax.random.split(jax.random.PRNGKey(0))
+        pos = jax.random.uniform(k1, (e, n, 3), minval=jnp.array([-1.0, -1.0, 0.05]), maxval=jnp.array([1.0, 1.0, 1.0]))
+        quat = rot.quat_from_euler(0.3 * jax.random.normal(k2, (e, n, 3)))
+        fn = jax.jit(lambda p, q: jnp.sum(jax.vmap(lambda a, b: camera.render(a, b, lm_pos, lm_quat))(p, q).rgba[..., 3].astype(jnp.uint32)))
+        return fn, (pos, quat)
+    env = envs.make("flock", n, "PID", auto_reset=True)
+    s0 = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), e))
+    if what == "env":
+        def run(s):
+            def body(s, k):
+                return env.step_batch(s, jax.random.uniform(k, (e, n, 3), minval=-1.0, maxval=1.0)), None
+            return jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), steps))[0].drones.pos
+        return jax.jit(run), (s0,)
+    cfg = config.make_config("paper", agents=n)
+    model = make_model(cfg, env.action_size)
+    params = model.init(jax.random.PRNGKey(0), n)
+    if what == "rollout":
+        def run(s):
+            def body(s, k):
+                a, logp, _ = model.act(params, s.obs, k)
+                return env.step_batch(s, a), logp
+            s, logp = jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), steps))
+            return jnp.sum(logp) + jnp.sum(s.drones.pos)
+        return jax.jit(run), (s0,)
+    if what == "learner":
+        opt = make_optimizer(cfg, model.groups)
+        rng = np.random.default_rng(0)
+        batch = dict(pixels=jnp.asarray(rng.integers(0, 256, (pairs, n, 48, 64, 4), dtype=np.uint8)),
+                     action=jnp.zeros((pairs, n, 3)), log_prob=jnp.zeros((pairs, n)) - 2.0, value=jnp.zeros((pairs,)),
+                     target=jnp.asarray(rng.normal(size=(pairs,)), jnp.float32),
+                     advantage=jnp.asarray(rng.normal(size=(pairs,)), jnp.float32))
+
+        def step(p, o, k):
+            (_, m), g = jax.value_and_grad(model.loss, has_aux=True)(p, p.get("encoder"), batch, k)
+            u, o = opt.update(g, o, p)
+            return optax.apply_updates(p, u), o, m["total_loss"]
+        return jax.jit(step), (params, opt.init(params), jax.random.PRNGKey(1))
+    raise SystemExit(f"unknown workload {what!r}")
+
+
+def device_events(trace_dir):
+    """[(name, dur_us)] of the device-side events in the newest perfetto trace under trace_dir."""
+    files = sorted(glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"), recursive=True), key=os.path.getmtime)
+    if not files:
+        raise SystemExit(f"no perfetto trace under {trace_dir}")
+    with gzip.open(files[-1]) as f:
+        trace = json.load(f)
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    pname = {e["pid"]: e.get("args", {}).get("name", "") for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
+    dev_pids = {p for p, nm in pname.items() if re.search(r"GPU|gpu|/device:", nm) and "CPU" not in nm}
+    return [(e["name"], float(e.get("dur", 0.0))) for e in events if e.get("ph") == "X" and e.get("pid") in dev_pids], pname
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("what", choices=["camera", "env", "rollout", "learner"])
+    ap.add_argument("--envs", type=int, default=8192)
+    ap.add_argument("--agents", type=int, default=4)
+    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--pairs", type=int, default=1000)
+    ap.add_argument("--top", type=int, default=20)
+    args = ap.parse_args(argv)
+    fn, fargs = workload(args.what, args.envs, args.agents, args.steps, args.pairs)
+    jax.block_until_ready(fn(*fargs))  # compile + warm-up
+    trace_dir = tempfile.mkdtemp(prefix="trace_")
+    t0 = time.perf_counter()
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        jax.block_until_ready(fn(*fargs))
+    wall = time.perf_counter() - t0
+    ev, pname = device_events(trace_dir)
+    if not ev:
+        print(f"no device events in the trace (processes: {sorted(set(pname.values()))[:8]})")
+        return
+    total = collections.Counter()
+    count = collections.Counter()
+    for name, dur in ev:
+        key = re.sub(r"[._]\d+$", "", name)  # fusion.123 -> fusion
+        total[key] += dur
+        count[key] += 1
+    busy = sum(total.values())
+    dev = jax.devices()[0].device_kind
+    print(f"# {dev}: {args.what} E={args.envs} N={args.agents} steps={args.steps}: wall {1e3 * wall:.1f} ms (traced), "
+          f"device busy {busy / 1e3:.1f} ms in {len(ev)} kernels ({busy / 1e3 / max(1, len(ev)) * 1e3:.1f} us each on average)")
+    print("| kernel | launches | total ms | share |")
+    print("| --- | ---: | ---: | ---: |")
+    for name, t in total.most_common(args.top):
+        print(f"| {name[:90]} | {count[name]} | {t / 1e3:.2f} | {100 * t / busy:.1f} % |")
+
+
+if __name__ == "__main__":
+    main()
