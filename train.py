@@ -29,6 +29,8 @@ def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
     ap.add_argument("--num-mini-batch", type=int, default=None)
     ap.add_argument("--obs-noise", default="none", help="noisy-observation experiment: none, shared or agent")
     ap.add_argument("--obs-noise-std", default="10", help="comma-separated sigmas (one for shared, one per agent)")
+    ap.add_argument("--solver-iterations", type=int, default=None, help="MJX contact solver iterations (default 4)")
+    ap.add_argument("--ls-iterations", type=int, default=None, help="MJX line-search iterations (default 8)")
     ap.add_argument("--iters-per-chunk", type=int, default=None, help="iterations per compiled chunk / console line")
     ap.add_argument("--eval-every", type=int, default=None, help="deterministic evaluation every k iterations (0: never)")
     ap.add_argument("--tensorboard", action="store_true", help="also write TensorBoard events to <run-dir>/tb")
@@ -55,8 +57,9 @@ def main(argv=None) -> int:
         log["tensorboard"] = True
     over = dict(task=args.task.replace("-", "_"), agents=args.agents, action=args.action.upper(), variant=args.variant,
                 seed=args.seed, num_seeds=args.num_seeds, obs_noise=args.obs_noise, obs_noise_std=std)
-    if args.total_steps is not None:
-        over["total_steps"] = args.total_steps
+    for name in ("total_steps", "solver_iterations", "ls_iterations"):
+        if getattr(args, name) is not None:
+            over[name] = getattr(args, name)
     try:
         cfg = make_config(args.preset, **over, ppo=ppo, log=log)
         from trvae_jax.run import run

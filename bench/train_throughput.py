@@ -34,10 +34,11 @@ def main(argv=None):
     ap.add_argument("--iters-per-chunk", type=int, default=2)
     ap.add_argument("--chunks", type=int, default=2)
     ap.add_argument("--ppo", default="{}", help='JSON overrides of the ppo section, e.g. \'{"ppo_epoch": 1}\'')
+    ap.add_argument("--set", default="{}", help='JSON overrides of top-level fields, e.g. \'{"solver_iterations": 2}\'')
     args = ap.parse_args(argv)
     cfg = config.make_config(args.preset, variant=args.variant, task=args.task, agents=args.agents,
                              num_seeds=args.num_seeds, log={"iters_per_chunk": args.iters_per_chunk},
-                             ppo=json.loads(args.ppo))
+                             ppo=json.loads(args.ppo), **json.loads(args.set))
     tr = make_train(cfg)
     r = tr.init_seeds(seed_keys(cfg))
     t0 = time.perf_counter()
@@ -53,7 +54,7 @@ def main(argv=None):
     steps = cfg.steps_per_iteration * args.iters_per_chunk * cfg.num_seeds
     full = comp + cfg.num_iterations / args.iters_per_chunk * dt
     dev = jax.devices()[0].device_kind
-    print(f"{dev}: {args.preset} {args.variant} ppo={args.ppo} {args.task} N={args.agents} seeds={cfg.num_seeds} E={cfg.ppo.num_envs} "
+    print(f"{dev}: {args.preset} {args.variant} ppo={args.ppo} set={args.set} {args.task} N={args.agents} seeds={cfg.num_seeds} E={cfg.ppo.num_envs} "
           f"T={cfg.ppo.num_steps}: compile {comp:.1f} s, {dt / args.iters_per_chunk:.2f} s per iteration, "
           f"{steps / dt:,.0f} env steps/s (all seeds); full budget {cfg.budget:,} steps/seed = {cfg.num_iterations} "
           f"iterations: {full / 60:.1f} min extrapolated (chunk times {[round(t, 2) for t in times]}); "

@@ -1,8 +1,10 @@
 """Layer shapes and parameter counts of spec §3, and the init choices that matter."""
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from trvae_jax import networks as nets
 
@@ -80,3 +82,25 @@ def test_pixel_mappo_nets():
     q = pc.init(KEY, stacked)
     assert pc.apply(q, stacked).shape == (2,)
     assert q["params"]["encoder"]["trunk"]["conv1"]["kernel"].shape == (8, 8, 16, 32)
+
+
+@pytest.mark.parametrize("k,s,c_in,f,hw", [(8, 4, 32, 4, (11, 15)), (5, 2, 64, 32, (4, 6)), (3, 1, 64, 64, (2, 4)),
+                                            (3, 2, 3, 5, (3, 2)), (4, 4, 2, 3, (2, 3))])
+def test_subpixel_conv_transpose_equals_flax_conv_transpose(k, s, c_in, f, hw):
+    """Our sub-pixel ConvTranspose against flax's (PyTorch semantics): same params, same outputs."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (3,) + hw + (c_in,))
+    ours = nets.ConvTranspose(f, k, s, bias_init=nn.initializers.normal(1.0))
+    params = ours.init(jax.random.PRNGKey(1), x)
+    ref = nn.ConvTranspose(f, (k, k), (s, s), padding="VALID", transpose_kernel=True)
+    assert jax.tree.map(jnp.shape, params) == jax.tree.map(jnp.shape, ref.init(jax.random.PRNGKey(1), x))
+    with jax.default_matmul_precision("highest"):
+        got, want = ours.apply(params, x), ref.apply(params, x)
+    assert got.shape == want.shape == (3, (hw[0] - 1) * s + k, (hw[1] - 1) * s + k, f)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
+    # and against the definition y[s i + t] += x[i] w[t] (PyTorch ConvTranspose2d), in numpy
+    w, b, xn = np.asarray(params["params"]["kernel"]), np.asarray(params["params"]["bias"]), np.asarray(x)
+    y = np.zeros(want.shape) + b
+    for i in range(hw[0]):
+        for j in range(hw[1]):
+            y[:, s * i:s * i + k, s * j:s * j + k] += np.einsum("nc,hwfc->nhwf", xn[:, i, j], w)
+    np.testing.assert_allclose(np.asarray(got), y, rtol=1e-5, atol=1e-5)

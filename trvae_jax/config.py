@@ -98,6 +98,10 @@ class TrainConfig:
     obs_noise: str = "none"
     obs_noise_std: tuple[float, ...] = (10.0,)
     render_every: int = 2
+    solver_iterations: int = 4
+    """MJX contact solver (Newton) iterations of the env; see ``envs.MAQCConfig``."""
+    ls_iterations: int = 8
+    """MJX line-search iterations per Newton iteration."""
     ppo: PPOConfig = PPOConfig()
     repr: ReprConfig = ReprConfig()
     log: LogConfig = LogConfig()
@@ -223,6 +227,8 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"unknown preset {cfg.preset!r}; known: {', '.join(PRESETS)}")
     _positive_int("agents", cfg.agents)
     _positive_int("num_seeds", cfg.num_seeds)
+    for name in ("render_every", "solver_iterations", "ls_iterations"):
+        _positive_int(name, getattr(cfg, name))
     for name in ("num_envs", "num_steps", "ppo_epoch", "num_mini_batch"):
         _positive_int(f"ppo.{name}", getattr(cfg.ppo, name))
     for name in ("iters_per_chunk", "eval_episodes"):

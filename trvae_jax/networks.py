@@ -9,7 +9,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Callable, Literal
 
 import flax.linen as nn
 import jax
@@ -77,6 +77,50 @@ class NatureEncoder(nn.Module):
         return mu, lo + 0.5 * (hi - lo) * (jnp.tanh(s) + 1.0)
 
 
+class ConvTranspose(nn.Module):
+    """PyTorch ``ConvTranspose2d`` (VALID): ``nn.ConvTranspose(transpose_kernel=True)`` computed by sub-pixels.
+
+    Same parameters (kernel [k, k, features, in], bias) and outputs as the flax layer, but with a
+    stride s > 1 it runs as one ordinary convolution of the input, with ceil(k/s)^2 taps and
+    s^2 x features outputs, followed by a depth-to-space shuffle. XLA lowers the flax form to a
+    convolution over the s-fold dilated input (zeros included); with 4 output channels that one
+    kernel took 70 % of the TRVAE learner step on an H100.
+    """
+
+    features: int
+    kernel: int
+    stride: int
+    kernel_init: Callable = nn.initializers.lecun_normal()
+    bias_init: Callable = nn.initializers.zeros
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        k, s, f = self.kernel, self.stride, self.features
+        c_in = x.shape[-1]
+        w = self.param("kernel", self.kernel_init, (k, k, f, c_in))
+        b = self.param("bias", self.bias_init, (f,))
+        batch, (h, wd) = x.shape[:-3], x.shape[-3:-1]
+        x = x.reshape((-1, h, wd, c_in))
+        out_h, out_w = (h - 1) * s + k, (wd - 1) * s + k
+        if s == 1:  # an ordinary convolution with the flipped kernel, fully padded
+            kern = jnp.transpose(w[::-1, ::-1], (0, 1, 3, 2))  # [k, k, in, f]
+            y = jax.lax.conv_general_dilated(x, kern, (1, 1), [(k - 1, k - 1)] * 2,
+                                             dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        else:
+            # y[s q + r] = sum_j x[q - j] w[r + s j]: pad the kernel to m = ceil(k / s) taps per phase,
+            # K[d, ..., (r, c)] = w[r + s (m - 1 - d)], then one VALID conv of the input padded by m - 1.
+            m = -(-k // s)
+            wp = jnp.pad(w, ((0, m * s - k), (0, m * s - k), (0, 0), (0, 0)))  # [m s, m s, f, in]
+            wp = wp.reshape(m, s, m, s, f, c_in)[::-1, :, ::-1]  # [d_y, r_y, d_x, r_x, f, in]
+            kern = jnp.transpose(wp, (0, 2, 5, 1, 3, 4)).reshape(m, m, c_in, s * s * f)
+            z = jax.lax.conv_general_dilated(x, kern, (1, 1), [(m - 1, m - 1)] * 2,
+                                             dimension_numbers=("NHWC", "HWIO", "NHWC"))
+            qh, qw = z.shape[1], z.shape[2]
+            y = z.reshape(-1, qh, qw, s, s, f).transpose(0, 1, 3, 2, 4, 5).reshape(-1, qh * s, qw * s, f)
+            y = y[:, :out_h, :out_w]
+        return (y + b).reshape(batch + (out_h, out_w, f))
+
+
 class NatureDecoder(nn.Module):
     """Mirror of the trunk: Dense d -> 512, ConvT 3x3/1 (64), 5x5/2 (32), 8x8/4 (C), linear out."""
 
@@ -87,8 +131,7 @@ class NatureDecoder(nn.Module):
         x = nn.relu(_dense(512, name="fc")(z)).reshape(z.shape[:-1] + (2, 4, 64))
 
         def deconv(f, k, s, gain, name):
-            return nn.ConvTranspose(f, (k, k), (s, s), padding="VALID", transpose_kernel=True,
-                                    kernel_init=_orth(gain), bias_init=nn.initializers.zeros, name=name)
+            return ConvTranspose(f, k, s, kernel_init=_orth(gain), bias_init=nn.initializers.zeros, name=name)
 
         x = nn.relu(deconv(64, 3, 1, RELU_GAIN, "deconv1")(x))
         x = nn.relu(deconv(32, 5, 2, RELU_GAIN, "deconv2")(x))
