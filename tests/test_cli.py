@@ -87,9 +87,10 @@ def test_evaluate_writes_eval_json_and_a_video(smoke_run):
 
     run_dir, p = smoke_run
     assert p.returncode == 0, p.stderr[-3000:]
-    video = run_dir / "eval.mp4"
+    video, still = run_dir / "eval.mp4", run_dir / "still.png"
     e = subprocess.run([sys.executable, "-m", "trvae_jax.evaluate", "--run-dir", str(run_dir), "--episodes", "2",
-                        "--video", str(video)], cwd=ROOT, capture_output=True, text=True, timeout=900)
+                        "--video", str(video), "--still", str(still), "--still-step", "120"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert e.returncode == 0, e.stderr[-3000:]
     ev = json.loads((run_dir / "eval.json").read_text())
     assert len(ev["returns"]) == 2 and all(math.isfinite(r) for r in ev["returns"])
@@ -97,11 +98,17 @@ def test_evaluate_writes_eval_json_and_a_video(smoke_run):
     # deterministic policy, identical envs: both episodes are the same
     assert ev["returns"][0] == pytest.approx(ev["returns"][1], rel=1e-6)
     with av.open(str(video)) as c:
-        frame = next(c.decode(video=0)).to_ndarray(format="rgb24")
-        n_frames = c.streams.video[0].frames
+        decoded = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    frame = decoded[0]
     assert frame.shape == (288, 2 * (192 + 7 * 64), 3)  # overview + 7 drone columns, 2x
     assert frame.std() > 10  # not blank
-    assert n_frames in (0, 242)  # some containers do not store the count
+    assert len(decoded) == 242
+    # the still is the video's frame 120, losslessly (the mp4 is H.264: close, not equal)
+    import matplotlib.image
+
+    png = np.round(matplotlib.image.imread(str(still))[..., :3] * 255).astype(int)
+    assert png.shape == frame.shape
+    assert np.abs(png - decoded[120].astype(int)).mean() < 6.0
 
 
 @pytest.mark.slow

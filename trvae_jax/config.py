@@ -98,9 +98,9 @@ class TrainConfig:
     obs_noise: str = "none"
     obs_noise_std: tuple[float, ...] = (10.0,)
     render_every: int = 2
-    solver_iterations: int = 4
+    solver_iterations: int = 2
     """MJX contact solver (Newton) iterations of the env; see ``envs.MAQCConfig``."""
-    ls_iterations: int = 8
+    ls_iterations: int = 4
     """MJX line-search iterations per Newton iteration."""
     ppo: PPOConfig = PPOConfig()
     repr: ReprConfig = ReprConfig()

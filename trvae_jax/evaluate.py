@@ -113,9 +113,13 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0, help="seed of the evaluation envs (the policy of trained seed 0)")
     ap.add_argument("--video", default=None, help="write an mp4 of the first episode here")
+    ap.add_argument("--still", default=None, help="write one frame of that video as a PNG here (no PyAV needed)")
+    ap.add_argument("--still-step", type=int, default=120, help="control step of the --still frame")
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
+    if not 0 <= args.still_step < EPISODE_STEPS:
+        ap.error(f"--still-step must be in [0, {EPISODE_STEPS})")
 
     from trvae_jax.checkpoint import CheckpointError, load_policy
     from trvae_jax.trainer import make_env
@@ -127,7 +131,7 @@ def main(argv=None) -> int:
         return 2
     cfg = act_fn.config
     env = make_env(cfg, auto_reset=False)
-    ret, rec = rollout(act_fn, env, args.episodes, args.seed, keep_poses=bool(args.video))
+    ret, rec = rollout(act_fn, env, args.episodes, args.seed, keep_poses=bool(args.video or args.still))
     ret = np.asarray(ret, float)
     out = {"run_dir": args.run_dir, "variant": cfg.variant, "task": cfg.task_name, "agents": cfg.agents,
            "episodes": args.episodes, "episode_steps": EPISODE_STEPS, "returns": ret.tolist(),
@@ -136,13 +140,19 @@ def main(argv=None) -> int:
         json.dump(out, f, indent=1)
     print(f"{args.episodes} deterministic episodes: return {out['mean']:.2f} +- {out['std']:.2f} (IQM {out['iqm']:.2f}); "
           f"wrote {os.path.join(args.run_dir, 'eval.json')}")
-    if args.video:
+    if args.video or args.still:
         pos, quat, lm, pixels = (None if x is None else (tuple(np.asarray(y) for y in x) if isinstance(x, tuple) else np.asarray(x))
                                  for x in rec)
         over = _overview_frames(pos, quat, lm)
         frames = np.stack([compose(over[t], None if pixels is None else pixels[t]) for t in range(len(over))])
-        write_mp4(args.video, frames)
-        print(f"wrote {args.video} ({len(frames)} frames, {frames.shape[2]}x{frames.shape[1]})")
+        if args.still:
+            from envs.maqc.render_sheet import write_png
+
+            write_png(args.still, frames[args.still_step])
+            print(f"wrote {args.still} (step {args.still_step}, {frames.shape[2]}x{frames.shape[1]})")
+        if args.video:
+            write_mp4(args.video, frames)
+            print(f"wrote {args.video} ({len(frames)} frames, {frames.shape[2]}x{frames.shape[1]})")
     return 0
 
 

@@ -91,9 +91,14 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
         json.dump({"config": config_lib.to_dict(cfg), "versions": _versions()}, f, indent=1)
 
     gb = config_lib.rollout_bytes(cfg) / 1e9
+    # Chunks are compiled once, so a run is whole chunks: the budget rounds up to them.
+    planned = cfg.num_chunks * cfg.log.iters_per_chunk
+    planned_note = "" if planned == cfg.num_iterations else (
+        f" (run as {cfg.num_chunks} chunks of {cfg.log.iters_per_chunk}: {planned} iterations, "
+        f"{planned * cfg.steps_per_iteration:,} env steps per seed)")
     say(f"trvae-jax {cfg.variant} on {cfg.task_name}, {cfg.agents} agents, {cfg.action.upper()}, preset {cfg.preset}, "
         f"{cfg.num_seeds} seed(s) x {cfg.ppo.num_envs} envs x {cfg.ppo.num_steps} steps; "
-        f"{cfg.num_iterations} iterations; rollout buffer {gb:.3f} GB; device {jax.devices()[0].device_kind}")
+        f"{cfg.num_iterations} iterations{planned_note}; rollout buffer {gb:.3f} GB; device {jax.devices()[0].device_kind}")
     trainer = make_train(cfg)
     runner = trainer.init_seeds(seed_keys(cfg))
     if resume:
@@ -119,7 +124,8 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
     last, eval_ret = {}, None
     it = start_it
     chunk_i = 0
-    while it < cfg.num_iterations:
+    last_return = float("nan")  # the newest finite training episode return
+    while it < planned:
         tc = time.perf_counter()
         runner, metrics = compiled(runner)
         metrics = jax.device_get(metrics)  # [K, iters] scalars only
@@ -139,17 +145,20 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
                 f.write(json.dumps(row) + "\n")
                 board.scalars(row)
         last = {k: _seed_mean(np.asarray(v)[:, -1]) for k, v in metrics.items()}
-        line = (f"it {it:5d}/{cfg.num_iterations}  steps {steps:,}  {cfg.steps_per_iteration * per_chunk * cfg.num_seeds / dt:,.0f} sps  "
-                f"return {_fmt(last['episode_return'])}  pi {_fmt(last['policy_loss'])}  v {_fmt(last['value_loss'])}")
+        chunk_returns = [r for r in (_seed_mean(x) for x in np.asarray(metrics["episode_return"]).T) if math.isfinite(r)]
+        if chunk_returns:
+            last_return = chunk_returns[-1]
+        line = (f"it {it:5d}/{planned}  steps {steps:,}  {cfg.steps_per_iteration * per_chunk * cfg.num_seeds / dt:,.0f} sps  "
+                f"return {_fmt(last_return)}  pi {_fmt(last['policy_loss'])}  v {_fmt(last['value_loss'])}")
         if "recon" in last:
             line += f"  rec {_fmt(last['recon'])}"
         if "posterior_loss" in last:
             line += f"  post {_fmt(last['posterior_loss'])}"
         steady = chunk_times[1:] or chunk_times
-        remaining = math.ceil((cfg.num_iterations - it) / per_chunk) * float(np.median(steady))
+        remaining = math.ceil((planned - it) / per_chunk) * float(np.median(steady))
         say(line + f"  eta {remaining / 60:.1f} min")
 
-        done = it >= cfg.num_iterations
+        done = it >= planned
         if cfg.log.eval_every and (done or (it // cfg.log.eval_every) != ((it - per_chunk) // cfg.log.eval_every)):
             te = time.perf_counter()
             ret = np.asarray(jax.device_get(trainer.evaluate(runner.train.params, eval_keys)))  # [K, episodes]
@@ -165,7 +174,7 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
             ckpt.export_policy(run_dir, runner.train.params, cfg, trainer.env.action_size)
 
     board.close()
-    summary.update(last=last, eval_return=None if eval_ret is None else eval_ret.tolist(),
+    summary.update(last=last, last_return=last_return, eval_return=None if eval_ret is None else eval_ret.tolist(),
                    train_s=time.perf_counter() - wall0, iterations=it, runner=runner)
     if chunk_times:
         say(f"done: {it} iterations in {summary['train_s']:.1f} s after {compile_s:.1f} s compile; run dir {run_dir}")

@@ -49,7 +49,6 @@ class CameraConfig:
     far: float = 3.0
     eye_offset: float = DRONE.arm  # along world z
     shadows: bool = True
-    unroll: int = 1  # drones per iteration of the scans over drones (a speed knob, same pixels)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -323,7 +322,7 @@ def _sphere_checker(hit):
     return (u + v) % 2 == 0
 
 
-def _shadowed(points, pos, quat, lm_pos, lm_quat, shape, unroll=1):
+def _shadowed(points, pos, quat, lm_pos, lm_quat, shape):
     """True where the ray from a point towards the light hits any object.
 
     The light direction is the same for every pixel, so in each body frame it is 3 scalars and
@@ -341,7 +340,7 @@ def _shadowed(points, pos, quat, lm_pos, lm_quat, shape, unroll=1):
     def drone(blocked, pose):
         return blocked | blocked_by("drone", 0, *pose), None
 
-    blocked, _ = jax.lax.scan(drone, jnp.zeros(points[0].shape, bool), (pos, quat), unroll=unroll)
+    blocked, _ = jax.lax.scan(drone, jnp.zeros(points[0].shape, bool), (pos, quat))
     for k in range(lm_pos.shape[0]):
         blocked |= blocked_by("landmark", k, lm_pos[k], lm_quat[k])
     return blocked
@@ -425,7 +424,7 @@ def render_views(
         dz, dndl = _nearest(_drone(o, d, shape, _light_in(cols)), near)
         return merge(carry, dz, dndl, i + 2), None
 
-    carry, _ = jax.lax.scan(drone, (z, ndl, code), (jnp.arange(n, dtype=jnp.int32), pos, quat), unroll=cfg.unroll)
+    carry, _ = jax.lax.scan(drone, (z, ndl, code), (jnp.arange(n, dtype=jnp.int32), pos, quat))
     for k in range(lm_pos.shape[0]):
         o, d, cols = _to_local(origin, dirs, lm_pos[k], lm_quat[k])
         lz, lndl = _nearest(_landmark(k, o, d, _light_in(cols)), near)
@@ -456,7 +455,7 @@ def render_views(
         zh = jnp.where(hit_any, jnp.where(ground, z, z - 1e-4), 0.0)
         points = tuple(origin[i] + zh * dirs[i] for i in range(3))
         points = (points[0], points[1], points[2] + jnp.where(ground, 1e-4, 0.0))
-        shadow = _shadowed(points, pos, quat, lm_pos, lm_quat, shape, cfg.unroll) & hit_any
+        shadow = _shadowed(points, pos, quat, lm_pos, lm_quat, shape) & hit_any
     else:
         shadow = jnp.zeros(z.shape, bool)
 

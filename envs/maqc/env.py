@@ -65,10 +65,12 @@ class MAQCConfig:
     """'code' (followers compare heights, the default) or 'paper' (eq. 9-12)."""
     jacobian: str = "auto"
     """MJX jacobian: 'sparse', 'dense' or 'auto' (sparse on CPU, whose dense path deadlocks)."""
-    solver_iterations: int = 4
-    """MJX Newton iterations for contacts."""
-    ls_iterations: int = 8
-    """MJX line-search iterations."""
+    solver_iterations: int = 2
+    """MJX Newton iterations for contacts (2: as close to a converged 8-iteration solve as 4 are,
+    docs/physics.md; each iteration costs a sequence of small kernels, which sets the latency
+    of small batches on a GPU)."""
+    ls_iterations: int = 4
+    """MJX line-search iterations per Newton iteration."""
 
 
 def _check_choice(name: str, value, allowed) -> None:

@@ -56,8 +56,8 @@ def scene_xml(
     drone_collision: str = "sphere",
     contacts: bool = True,
     jacobian: str = "sparse",
-    solver_iterations: int = 4,
-    ls_iterations: int = 8,
+    solver_iterations: int = 2,
+    ls_iterations: int = 4,
 ) -> str:
     """MJCF of the scene. Drones are bodies 1..A with free joints, landmarks follow."""
     if drone_collision not in DRONE_COLLISIONS:
