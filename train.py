@@ -29,8 +29,8 @@ def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
     ap.add_argument("--num-mini-batch", type=int, default=None)
     ap.add_argument("--obs-noise", default="none", help="noisy-observation experiment: none, shared or agent")
     ap.add_argument("--obs-noise-std", default="10", help="comma-separated sigmas (one for shared, one per agent)")
-    ap.add_argument("--solver-iterations", type=int, default=None, help="MJX contact solver iterations (default 4)")
-    ap.add_argument("--ls-iterations", type=int, default=None, help="MJX line-search iterations (default 8)")
+    ap.add_argument("--solver-iterations", type=int, default=None, help="MJX contact solver iterations (default 2)")
+    ap.add_argument("--ls-iterations", type=int, default=None, help="MJX line-search iterations (default 4)")
     ap.add_argument("--iters-per-chunk", type=int, default=None, help="iterations per compiled chunk / console line")
     ap.add_argument("--eval-every", type=int, default=None, help="deterministic evaluation every k iterations (0: never)")
     ap.add_argument("--tensorboard", action="store_true", help="also write TensorBoard events to <run-dir>/tb")
@@ -68,8 +68,7 @@ def main(argv=None) -> int:
     except (ConfigError, checkpoint.CheckpointError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    last = summary.get("last", {})
-    ret = last.get("episode_return", float("nan"))
+    ret = summary.get("last_return", float("nan"))  # the newest iteration that finished an episode
     print(f"final episode return {ret:.3f}" + (f"; deterministic eval {summary['eval_return']}" if summary.get("eval_return") else ""))
     return 0
 

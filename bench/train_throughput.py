@@ -34,7 +34,7 @@ def main(argv=None):
     ap.add_argument("--iters-per-chunk", type=int, default=2)
     ap.add_argument("--chunks", type=int, default=2)
     ap.add_argument("--ppo", default="{}", help='JSON overrides of the ppo section, e.g. \'{"ppo_epoch": 1}\'')
-    ap.add_argument("--set", default="{}", help='JSON overrides of top-level fields, e.g. \'{"solver_iterations": 2}\'')
+    ap.add_argument("--set", default="{}", help='JSON overrides of top-level fields, e.g. \'{"solver_iterations": 4, "ls_iterations": 8}\'')
     args = ap.parse_args(argv)
     cfg = config.make_config(args.preset, variant=args.variant, task=args.task, agents=args.agents,
                              num_seeds=args.num_seeds, log={"iters_per_chunk": args.iters_per_chunk},
