@@ -61,6 +61,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     spec = importlib.util.spec_from_file_location("camera_old", args.old)
     old = importlib.util.module_from_spec(spec)
+    sys.modules["camera_old"] = old  # dataclasses look their module up
     spec.loader.exec_module(old)
     print(f"# {jax.devices()[0].device_kind}, jax {jax.__version__}", flush=True)
     pos, quat = scenes(jax.random.PRNGKey(3), 64, 4)
