@@ -126,7 +126,8 @@ def main(argv=None):
         count[key] += 1
     busy = sum(total.values())
     dev = jax.devices()[0].device_kind
-    print(f"# {dev}: {args.what} E={args.envs} N={args.agents} steps={args.steps}: wall {1e3 * wall:.1f} ms (traced), "
+    shape = f"pairs={args.pairs}" if args.what == "learner" else f"E={args.envs}" + (f" steps={args.steps}" if args.what != "camera" else "")
+    print(f"# {dev}: {args.what} {shape} N={args.agents}: wall {1e3 * wall:.1f} ms (traced), "
           f"device busy {busy / 1e3:.1f} ms in {len(ev)} kernels ({busy / 1e3 / max(1, len(ev)) * 1e3:.1f} us each on average)")
     print("| kernel | launches | total ms | share |")
     print("| --- | ---: | ---: | ---: |")
