@@ -82,7 +82,6 @@ def main(argv=None):
     vision = env_of()
     model = make_model(cfg, vision.action_size)
     params = model.init(jax.random.PRNGKey(0), n)
-    rows = []
     for what in args.what.split(","):
         if what == "physics":
             fn, arg = env_scan(env_of(obs="kin"))
@@ -111,7 +110,7 @@ def main(argv=None):
             def fn(s):
                 def body(s, k):
                     a, logp, v = model.act(params, s.obs, k)
-                    if only_act:
+                    if only_act:  # feed a (never taken) dependency back so the forward pass stays in the loop
                         return s.replace(obs=s.obs.replace(pixels=s.obs.pixels + (jnp.sum(v) > 1e9).astype(jnp.uint8))), logp
                     return vision.step_batch(s, a), logp
 
@@ -122,7 +121,6 @@ def main(argv=None):
         else:
             raise SystemExit(f"unknown --what entry {what!r}")
         dt, comp = _time(fn, arg, args.repeats)
-        rows.append((what, 1e3 * dt / t, comp))
         print(f"| {what} | {1e3 * dt / t:.3f} ms/step | {e * t / dt:,.0f} env steps/s | compile {comp:.1f} s |", flush=True)
 
 

@@ -94,9 +94,7 @@ class AutoReset:
 
     def step_batch(self, states: EnvState, actions: Array, axis_name: str | None = None) -> EnvState:
         """``vmap(step)`` over a leading env axis (see the wrapped env's ``step_batch``)."""
-        batch = getattr(self.env, "step_batch", None)
-        states = batch(states, actions, axis_name) if batch else jax.vmap(self.env.step)(states, actions)
-        return jax.vmap(self._reset_if_done)(states)
+        return jax.vmap(self._reset_if_done)(self.env.step_batch(states, actions, axis_name))
 
     def _reset_if_done(self, state: EnvState) -> EnvState:
         ep = state.episode

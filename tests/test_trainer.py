@@ -167,3 +167,13 @@ def test_policy_export_acts_like_the_trainer(tiny_trainer, tmp_path):
     (tmp_path / "policy" / "params.msgpack").write_bytes(b"broken")
     with pytest.raises(checkpoint.CheckpointError, match="missing or corrupt"):
         checkpoint.load_policy(str(tmp_path))
+
+
+def test_train_config_env_defaults_are_the_envs_own():
+    """config.py stays free of the MJX import, so it repeats these env defaults: keep them equal."""
+    from envs.maqc.env import MAQCConfig
+
+    cfg, env_cfg = config.TrainConfig(), MAQCConfig()
+    for name in ("render_every", "solver_iterations", "ls_iterations", "obs_noise"):
+        assert getattr(cfg, name) == getattr(env_cfg, name), name
+    assert tuple(cfg.obs_noise_std) == tuple(env_cfg.obs_noise_std)

@@ -282,9 +282,12 @@ def _primitives(kind, k, o, d, shape, light):
     return _drone(o, d, shape, light) if kind == "drone" else _landmark(k, o, d, light)
 
 
+_LIGHT = tuple(float(x) for x in LIGHT_DIR)
+
+
 def _light_in(cols):
     """The light direction in a body frame (scalars): R^T l."""
-    return tuple(_dot(cols[j], tuple(float(x) for x in LIGHT_DIR)) for j in range(3))
+    return tuple(_dot(cols[j], _LIGHT) for j in range(3))
 
 
 def _nearest(parts, near):
@@ -330,8 +333,7 @@ def _shadowed(points, pos, quat, lm_pos, lm_quat, shape):
     body whatever N is; unrolled, XLA fuses the whole primary pass into every test).
     """
     def blocked_by(kind, k, p, q):
-        o, _, cols = _to_local(points, (0.0, 0.0, 0.0), p, q)
-        d = _light_in(cols)
+        o, d, _ = _to_local(points, _LIGHT, p, q)  # d: the light in the body frame, 3 scalars
         hit = jnp.zeros(points[0].shape, bool)
         for t0, t1, _ in _primitives(kind, k, o, d, shape, d):
             hit |= (t1 > 1e-4) & (t0 <= t1)

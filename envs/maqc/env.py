@@ -213,7 +213,7 @@ class MAQCEnv:
             return jax.vmap(self.step)(states, actions)
         with jax.default_matmul_precision("highest"):
             s, subs = jax.vmap(lambda st, a: self._step(st, a, render=False))(states, actions.astype(self.dtype))
-            fresh = (states.step % self.cfg.render_every) == 0  # [E]
+            fresh = self._fresh_frame(states.step)  # [E]
             need = jnp.any(fresh).astype(jnp.int32)
             if axis_name is not None:
                 need = jax.lax.psum(need, axis_name)
@@ -226,6 +226,10 @@ class MAQCEnv:
             frame = jax.lax.cond(need > 0, new_frames, lambda: states.frame)
             obs = jax.vmap(self._observe)(s.drones, frame, subs)
         return s.replace(frame=frame, obs=obs)
+
+    def _fresh_frame(self, step: Array) -> Array:
+        """The render hold: the step leaving ``step`` renders a new frame (steps 1, 1+k, ...)."""
+        return (step % self.cfg.render_every) == 0
 
     def _check_action(self, action: Array, batch_dims: int) -> None:
         want = (self.num_agents, self.action_size)
@@ -296,7 +300,7 @@ class MAQCEnv:
         frame, key = state.frame, state.key
         if self.vision:
             if render:
-                fresh = (state.step % self.cfg.render_every) == 0  # new frames on steps 1, 1+k, ...
+                fresh = self._fresh_frame(state.step)
                 frame = jax.lax.cond(fresh, lambda: self.render(drones, data), lambda: state.frame)
             key, sub = jax.random.split(key)
         else:
