@@ -1,7 +1,12 @@
 """Where the GPU time goes: the top device kernels of one compiled call, from a JAX profiler trace.
 
 Runs one warm call of a workload under ``jax.profiler.trace(..., create_perfetto_trace=True)``
-and sums the device-side events of the trace by kernel name (no TensorBoard needed):
+and sums the device-side events of the trace (no TensorBoard needed), by kernel name and by
+*scope*: each kernel's HLO instruction is looked up in the compiled program, whose metadata
+names the JAX scopes it came from (the env's ``action_layer`` / ``physics`` / ``camera``, MJX's
+own ``fwd_position`` / ``solve`` / ..., and, with ``--scopes`` (default), the MJX stages and
+collision routines wrapped in scopes by this tool: ``kinematics``, ``crb``, ``factor_m``,
+``collision/plane_cylinder``, ``make_constraint``, ``solve/_linesearch``, ...):
 
 * ``camera``: ``camera.render`` on E scenes of N drones (random poses, landmarks, shadows);
 * ``env``: ``--steps`` vision env steps (``step_batch``, PID, render hold) over E envs;
@@ -10,12 +15,14 @@ and sums the device-side events of the trace by kernel name (no TensorBoard need
 
     python bench/profile_top.py camera --envs 8192
     python bench/profile_top.py rollout --envs 20 --steps 50
+    python bench/profile_top.py env --envs 16 --steps 2 --host     # CPU: the thunks' host events
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import glob
 import gzip
 import json
@@ -38,6 +45,72 @@ from envs.maqc.constants import LANDMARK_INIT_POS  # noqa: E402
 from trvae_jax import config  # noqa: E402
 from trvae_jax.model import make_model  # noqa: E402
 from trvae_jax.trainer import make_optimizer  # noqa: E402
+
+
+def instrument_mjx():
+    """Wrap MJX's pipeline stages and collision routines in named scopes (profiling only).
+
+    MJX scopes only its top-level stages; the stages below are looked up as module attributes
+    at trace time, so wrapping them here names their kernels without touching MJX's results.
+    """
+    from mujoco.mjx._src import collision_driver, constraint, passive, smooth, solver
+
+    def scoped(fn, name=None):
+        if getattr(fn, "_profile_scoped", False):
+            return fn
+
+        @functools.wraps(fn)  # keeps attributes MJX reads (a collision routine's ncon)
+        def wrapper(*a, **k):
+            with jax.named_scope(name or fn.__name__):
+                return fn(*a, **k)
+
+        wrapper._profile_scoped = True
+        return wrapper
+
+    for mod, names in ((smooth, ("kinematics", "com_pos", "camlight", "crb", "factor_m", "transmission", "com_vel", "rne")),
+                       (collision_driver, ("collision",)), (constraint, ("make_constraint",)), (passive, ("passive",)),
+                       (solver, ("_linesearch", "_update_constraint", "_update_gradient"))):
+        for name in names:
+            setattr(mod, name, scoped(getattr(mod, name)))
+    create = solver.Context.create
+    if not getattr(create, "_profile_scoped", False):
+        solver.Context.create = classmethod(scoped(create.__func__, "context_create"))
+    funcs = collision_driver._COLLISION_FUNC
+    pair_names = set()
+    for key, fn in list(funcs.items()):
+        pair = "_".join(getattr(t, "name", str(t)).lower() for t in key)  # e.g. plane_cylinder
+        funcs[key] = scoped(fn, pair)
+        pair_names.add(pair)
+    SCOPES.update({"kinematics", "com_pos", "camlight", "crb", "factor_m", "transmission", "com_vel", "rne",
+                   "collision", "make_constraint", "passive", "_linesearch", "_update_constraint",
+                   "_update_gradient", "context_create"})
+    SCOPES.update(pair_names)
+
+
+# Path components of an op_name that count as scopes (the rest are primitives and jit wrappers).
+SCOPES = {"action_layer", "physics", "camera", "primary_drones", "primary_landmarks", "shadows", "forward", "fwd_position", "fwd_velocity", "fwd_actuation",
+          "fwd_acceleration", "solve", "euler", "sensor_pos", "sensor_vel", "sensor_acc"}
+
+
+def op_names(hlo_text):
+    """{HLO instruction name: metadata op_name} of a compiled program's text."""
+    out = {}
+    for m in re.finditer(r"^\s*(?:ROOT )?%?([\w.\-]+) = [^\n]*?metadata=\{[^}]*?op_name=\"([^\"]*)\"", hlo_text, re.M):
+        out[m.group(1)] = m.group(2)
+    return out
+
+
+def _unwrap(part):
+    """vmap(physics) -> physics, jvp(vmap(camera)) -> camera."""
+    while (m := re.fullmatch(r"\w+\((.*)\)", part)) is not None:
+        part = m.group(1)
+    return part
+
+
+def scope_of(op_name, depth):
+    path = [p for p in map(_unwrap, op_name.split("/")) if p in SCOPES]
+    # a collision routine's own scope sits under "collision"; keep the last `depth` known parts
+    return "/".join(path[-depth:]) if path else "(outside the named scopes)"
 
 
 def workload(what, e, n, steps, pairs):
@@ -85,8 +158,12 @@ def workload(what, e, n, steps, pairs):
     raise SystemExit(f"unknown workload {what!r}")
 
 
-def device_events(trace_dir):
-    """[(name, dur_us)] of the device-side events in the newest perfetto trace under trace_dir."""
+def device_events(trace_dir, host=False):
+    """[(name, hlo_op, dur_us)] of the device-side events in the newest perfetto trace under trace_dir.
+
+    ``host``: the CPU backend's thunk events instead (they carry ``hlo_op`` too), for trying
+    the tool without a GPU.
+    """
     files = sorted(glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"), recursive=True), key=os.path.getmtime)
     if not files:
         raise SystemExit(f"no perfetto trace under {trace_dir}")
@@ -94,8 +171,13 @@ def device_events(trace_dir):
         trace = json.load(f)
     events = trace["traceEvents"] if isinstance(trace, dict) else trace
     pname = {e["pid"]: e.get("args", {}).get("name", "") for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
-    dev_pids = {p for p, nm in pname.items() if re.search(r"GPU|gpu|/device:", nm) and "CPU" not in nm}
-    return [(e["name"], float(e.get("dur", 0.0))) for e in events if e.get("ph") == "X" and e.get("pid") in dev_pids], pname
+    if host:
+        dev_pids = {p for p, nm in pname.items() if "/host:CPU" in nm}
+    else:
+        dev_pids = {p for p, nm in pname.items() if re.search(r"GPU|gpu|/device:", nm) and "CPU" not in nm}
+    return [(e["name"], e.get("args", {}).get("hlo_op", ""), float(e.get("dur", 0.0))) for e in events
+            if e.get("ph") == "X" and e.get("pid") in dev_pids and not e["name"].startswith("end: ")
+            and (not host or "hlo_op" in e.get("args", {}))], pname
 
 
 def main(argv=None):
@@ -106,24 +188,42 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--pairs", type=int, default=1000)
     ap.add_argument("--top", type=int, default=20)
+    ap.add_argument("--depth", type=int, default=3, help="scope path components kept per row")
+    ap.add_argument("--no-scopes", action="store_true", help="leave MJX's stages unwrapped")
+    ap.add_argument("--host", action="store_true", help="CPU backend: sum the thunks' host events")
     args = ap.parse_args(argv)
+    if not args.no_scopes:
+        instrument_mjx()
     fn, fargs = workload(args.what, args.envs, args.agents, args.steps, args.pairs)
-    jax.block_until_ready(fn(*fargs))  # compile + warm-up
+    t0 = time.perf_counter()
+    compiled = fn.lower(*fargs).compile()
+    names = op_names(compiled.as_text())
+    print(f"# compiled in {time.perf_counter() - t0:.1f} s; {len(names)} HLO instructions with metadata", flush=True)
+    jax.block_until_ready(compiled(*fargs))  # warm-up
     trace_dir = tempfile.mkdtemp(prefix="trace_")
     t0 = time.perf_counter()
     with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
-        jax.block_until_ready(fn(*fargs))
+        jax.block_until_ready(compiled(*fargs))
     wall = time.perf_counter() - t0
-    ev, pname = device_events(trace_dir)
+    ev, pname = device_events(trace_dir, args.host)
     if not ev:
         print(f"no device events in the trace (processes: {sorted(set(pname.values()))[:8]})")
         return
     total = collections.Counter()
     count = collections.Counter()
-    for name, dur in ev:
+    by_scope = collections.Counter()
+    scope_n = collections.Counter()
+    matched = 0.0
+    for name, hlo_op, dur in ev:
         key = re.sub(r"[._]\d+$", "", name)  # fusion.123 -> fusion
         total[key] += dur
         count[key] += 1
+        op = names.get(hlo_op) or names.get(name) or names.get(re.sub(r"_(\d+)$", r".\1", name))
+        if op is not None:
+            matched += dur
+        scope = scope_of(op, args.depth) if op is not None else "(kernel not found in the HLO)"
+        by_scope[scope] += dur
+        scope_n[scope] += 1
     busy = sum(total.values())
     dev = jax.devices()[0].device_kind
     shape = f"pairs={args.pairs}" if args.what == "learner" else f"E={args.envs}" + (f" steps={args.steps}" if args.what != "camera" else "")
@@ -133,6 +233,11 @@ def main(argv=None):
     print("| --- | ---: | ---: | ---: |")
     for name, t in total.most_common(args.top):
         print(f"| {name[:90]} | {count[name]} | {t / 1e3:.2f} | {100 * t / busy:.1f} % |")
+    print(f"\nBy scope ({100 * matched / busy:.0f} % of the busy time mapped to an HLO instruction):\n")
+    print("| scope | kernels | total ms | share |")
+    print("| --- | ---: | ---: | ---: |")
+    for name, t in by_scope.most_common(max(args.top, 30)):
+        print(f"| {name} | {scope_n[name]} | {t / 1e3:.2f} | {100 * t / busy:.1f} % |")
 
 
 if __name__ == "__main__":
