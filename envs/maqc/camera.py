@@ -278,6 +278,26 @@ def _to_local(o, d, pos, quat):
     return tuple(_dot(cols[j], rel) for j in range(3)), tuple(_dot(cols[j], d) for j in range(3)), cols
 
 
+def _camera_rays_local(eye, fwd, right, up, pos, quat, cfg):
+    """Every pixel's ray of V cameras in one body's frame, plus R's columns.
+
+    The origin is the eye, one point per camera: it is turned into the body frame as [V, 1, 1]
+    scalars, and the directions are combined from the turned camera basis (d = f + x r + y u),
+    so no per-pixel rotation is done per object.
+    """
+    r = rot.quat_to_mat(quat)
+    cols = tuple((r[0, j], r[1, j], r[2, j]) for j in range(3))
+    col = lambda v: v[:, None, None]  # noqa: E731  [V] -> [V, 1, 1]
+    rel = tuple(eye[:, i] - pos[i] for i in range(3))
+    o = tuple(col(_dot(cols[j], rel)) for j in range(3))
+    x, y = pixel_offsets(cfg, eye.dtype)
+    t = np.tan(np.deg2rad(cfg.fov_deg) / 2)
+    xt, yt = x * t, y * t
+    basis = [tuple(_dot(cols[j], tuple(v[:, i] for i in range(3))) for j in range(3)) for v in (fwd, right, up)]
+    d = tuple(col(basis[0][j]) + xt * col(basis[1][j]) + yt * col(basis[2][j]) for j in range(3))
+    return o, d, cols
+
+
 def _primitives(kind, k, o, d, shape, light):
     return _drone(o, d, shape, light) if kind == "drone" else _landmark(k, o, d, light)
 
@@ -421,20 +441,21 @@ def render_views(
 
     def drone(carry, x):
         i, p, q = x
-        o_w, d_w, _ = rays()
-        o, d, cols = _to_local(o_w, d_w, p, q)
+        o, d, cols = _camera_rays_local(eye, fwd, right, up, p, q, cfg)
         dz, dndl = _nearest(_drone(o, d, shape, _light_in(cols)), near)
         return merge(carry, dz, dndl, i + 2), None
 
-    carry, _ = jax.lax.scan(drone, (z, ndl, code), (jnp.arange(n, dtype=jnp.int32), pos, quat))
-    for k in range(lm_pos.shape[0]):
-        o, d, cols = _to_local(origin, dirs, lm_pos[k], lm_quat[k])
-        lz, lndl = _nearest(_landmark(k, o, d, _light_in(cols)), near)
-        lcode = jnp.int32(n + 2 + k)
-        if k == 0:  # the checker texture, from the hit point in the sphere's frame
-            hit = tuple(o[i] + lz * d[i] for i in range(3))
-            lcode = jnp.where(_sphere_checker(hit), lcode + _BLACK, lcode)
-        carry = merge(carry, lz, lndl, lcode)
+    with jax.named_scope("primary_drones"):  # scopes name the kernels in a profile
+        carry, _ = jax.lax.scan(drone, (z, ndl, code), (jnp.arange(n, dtype=jnp.int32), pos, quat))
+    with jax.named_scope("primary_landmarks"):
+        for k in range(lm_pos.shape[0]):
+            o, d, cols = _camera_rays_local(eye, fwd, right, up, lm_pos[k], lm_quat[k], cfg)
+            lz, lndl = _nearest(_landmark(k, o, d, _light_in(cols)), near)
+            lcode = jnp.int32(n + 2 + k)
+            if k == 0:  # the checker texture, from the hit point in the sphere's frame
+                hit = tuple(o[i] + lz * d[i] for i in range(3))
+                lcode = jnp.where(_sphere_checker(hit), lcode + _BLACK, lcode)
+            carry = merge(carry, lz, lndl, lcode)
     z, ndl, code = carry
     seg = (code & (_BLACK - 1)) - 1
     black = code >= _BLACK
@@ -457,7 +478,8 @@ def render_views(
         zh = jnp.where(hit_any, jnp.where(ground, z, z - 1e-4), 0.0)
         points = tuple(origin[i] + zh * dirs[i] for i in range(3))
         points = (points[0], points[1], points[2] + jnp.where(ground, 1e-4, 0.0))
-        shadow = _shadowed(points, pos, quat, lm_pos, lm_quat, shape) & hit_any
+        with jax.named_scope("shadows"):
+            shadow = _shadowed(points, pos, quat, lm_pos, lm_quat, shape) & hit_any
     else:
         shadow = jnp.zeros(z.shape, bool)
 
