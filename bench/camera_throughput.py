@@ -62,8 +62,8 @@ def bench_camera(num_envs, n, batches, repeats, shadows=True):
     return compile_s, num_envs * n * batches / dt
 
 
-def bench_env(num_envs, n, steps, repeats):
-    env = envs.make("flock", n, "PID", auto_reset=True)
+def bench_env(num_envs, n, steps, repeats, **opts):
+    env = envs.make("flock", n, "PID", auto_reset=True, **opts)
     step = env.step_batch
 
     def run(s):
@@ -92,9 +92,15 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-shadows", action="store_true", help="camera bench without the shadow rays")
     ap.add_argument("--json", default=None, help="append results as JSON lines to this file")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="env option for the env bench, e.g. --set jacobian=sparse --set contact_solve=mjx")
     args = ap.parse_args(argv)
+    opts = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        opts[key] = int(value) if value.isdigit() else value
     dev = jax.devices()[0]
-    print(f"# device: {dev.platform} {dev.device_kind}, jax {jax.__version__}", flush=True)
+    print(f"# device: {dev.platform} {dev.device_kind}, jax {jax.__version__}" + (f", env options {opts}" if opts else ""), flush=True)
     print("| bench | N | E | frames/s | env steps/s | compile s |")
     print("| --- | ---: | ---: | ---: | ---: | ---: |", flush=True)
     for what in args.what.split(","):
@@ -107,7 +113,7 @@ def main(argv=None):
                         sps, note = fps / n, ""
                     else:
                         steps = max(4, min(100, 50_000 // (e * n)))
-                        comp, sps, ok = bench_env(e, n, steps, args.repeats)
+                        comp, sps, ok = bench_env(e, n, steps, args.repeats, **opts)
                         fps, note = sps * n / 2, "" if ok else " (non-finite!)"  # new frames every 2nd step
                 except Exception as err:  # report and go on (e.g. out of memory)
                     print(f"| {what} | {n} | {e} | failed: {type(err).__name__}: {str(err)[:80]} | | |", flush=True)

@@ -8,7 +8,10 @@ inside the compiled ``lax.scan``; compile time is reported separately from the s
 
 Variants: ``sphere`` (default env), ``cylinder`` (exact cylinder drone-drone proxy), ``none``
 (no drone-drone pairs, ground contacts only), ``nocontact`` (MJX with contacts disabled),
-``jax`` (pure-JAX integrator, no MJX).
+``jax`` (pure-JAX integrator, no MJX), ``landmarks`` (the vision scene's physics: 4 landmarks
+resting on the ground, state observations, no camera), ``landmarks_nopair`` (the same without
+the drone-landmark pairs: what those candidate pairs cost), ``landmarks_mjx`` (the landmarks
+with ``mjx.forward``'s own dense Hessian instead of the block solve).
 """
 
 from __future__ import annotations
@@ -32,24 +35,58 @@ VARIANTS = {
     "none": dict(drone_collision="none"),
     "nocontact": dict(drone_collision="none", _contacts=False),
     "jax": dict(backend="jax"),
+    "landmarks": dict(landmarks=True),
+    "landmarks_nopair": dict(landmarks=True, _drone_landmark=False),
+    "landmarks_mjx": dict(landmarks=True, contact_solve="mjx"),
 }
+
+
+def _reput(env):
+    """Upload a modified ``env.mj_model`` again (and redo the block plan, which depends on it)."""
+    from mujoco import mjx
+
+    from envs.maqc import contact_solver
+
+    env.mjx_model = mjx.put_model(env.mj_model, impl="jax")
+    if env.cfg.contact_solve == "blocks":
+        env.block_plan = contact_solver.plan_for(env.mj_model, env.num_agents)
+    return env
 
 
 def make_env(task, n, action, variant, jacobian):
     opts = dict(VARIANTS[variant])
     opts.setdefault("obs", "kin")  # state observations: physics throughput (the camera has its own bench)
     contacts = opts.pop("_contacts", True)
+    drone_landmark = opts.pop("_drone_landmark", True)
     if opts.get("backend") != "jax":
         opts["jacobian"] = jacobian
     env = envs.make(task, n, action, **opts)
     if not contacts:  # same model with MuJoCo's contact flag off
-        from mujoco import mjx
-
         import mujoco
 
         env.mj_model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
-        env.mjx_model = mjx.put_model(env.mj_model, impl="jax")
+        _reput(env)
+    if not drone_landmark:  # landmarks keep the ground (its conaffinity has bit 4), lose the drones
+        from envs.maqc.constants import LANDMARK_NAMES
+
+        for name in LANDMARK_NAMES:
+            env.mj_model.geom(name).conaffinity = 0
+        _reput(env)
     return env
+
+
+def set_solver(env, solver=None, iterations=None, ls_iterations=None):
+    """Re-put the env's MJX model with another constraint solver ('newton' / 'cg') or iteration counts."""
+    import mujoco
+
+    opt = env.mj_model.opt
+    if solver:
+        opt.solver = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}[solver.lower()]
+    if iterations:
+        opt.iterations = iterations
+    if ls_iterations:
+        opt.ls_iterations = ls_iterations
+    return _reput(env)
 
 
 def bench(env, num_envs, steps, repeats):
@@ -90,15 +127,22 @@ def main(argv=None):
     ap.add_argument("--action", default="PID")
     ap.add_argument("--variants", default="sphere")
     ap.add_argument("--jacobian", default="auto")
+    ap.add_argument("--solver", default=None, help="MJX constraint solver: newton (the env's) or cg")
+    ap.add_argument("--iterations", type=int, default=None, help="solver iterations (env default 2)")
+    ap.add_argument("--ls-iterations", type=int, default=None, help="line-search iterations (env default 4)")
     ap.add_argument("--json", default=None, help="append results as JSON lines to this file")
     args = ap.parse_args(argv)
     dev = jax.devices()[0]
-    print(f"# device: {dev.platform} {dev.device_kind}, jax {jax.__version__}, task {args.task}, action {args.action}", flush=True)
+    print(f"# device: {dev.platform} {dev.device_kind}, jax {jax.__version__}, task {args.task}, action {args.action}, "
+          f"jacobian {args.jacobian}, solver {args.solver or 'newton'} {args.iterations or 'default'} x "
+          f"{args.ls_iterations or 'default'}", flush=True)
     print("| variant | N | E | env steps/s | drone steps/s | compile s |")
     print("| --- | ---: | ---: | ---: | ---: | ---: |", flush=True)
     for variant in args.variants.split(","):
         for n in map(int, args.agents.split(",")):
             env = make_env(args.task, n, args.action, variant, args.jacobian)
+            if args.solver or args.iterations or args.ls_iterations:
+                env = set_solver(env, args.solver, args.iterations, args.ls_iterations)
             for e in map(int, args.envs.split(",")):
                 steps = args.steps or max(8, min(200, 200_000 // (e * n)))
                 try:

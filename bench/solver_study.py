@@ -20,10 +20,14 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import envs  # noqa: E402
+from bench.env_throughput import set_solver  # noqa: E402
 
 
-def trajectories(n, e, t, it, ls, key):
-    env = envs.make("flock", n, "PID", obs="kin", landmarks=True, solver_iterations=it, ls_iterations=ls)
+def trajectories(n, e, t, it, ls, key, solver="newton", jacobian="auto"):
+    env = envs.make("flock", n, "PID", obs="kin", landmarks=True, solver_iterations=it, ls_iterations=ls,
+                    jacobian=jacobian)
+    if solver != "newton":
+        set_solver(env, solver)
     acts = jax.random.uniform(key, (t, e, n, 3), minval=-1.0, maxval=1.0)
 
     def run(s):
@@ -43,7 +47,9 @@ def main(argv=None):
     ap.add_argument("--envs", type=int, default=16)
     ap.add_argument("--steps", type=int, default=240)
     ap.add_argument("--agents", type=int, default=4)
-    ap.add_argument("--settings", default="1x4,2x4,4x8", help="solver x line-search iterations to compare")
+    ap.add_argument("--settings", default="1x4,2x4,4x8",
+                    help="solver x line-search iterations to compare; 'cg:8x4' for the CG solver, "
+                         "'...:sparse' / '...:dense' for the jacobian")
     args = ap.parse_args(argv)
     key = jax.random.PRNGKey(0)
     ref_pos, ref_lm = trajectories(args.agents, args.envs, args.steps, 8, 16, key)
@@ -51,11 +57,14 @@ def main(argv=None):
     print("| solver x line search | drone position, max diff (m) | envs with any diff | landmark position, max diff (m) | lowest drone z (m) |")
     print("| --- | ---: | ---: | ---: | ---: |")
     for item in args.settings.split(","):
-        it, ls = (int(x) for x in item.split("x"))
-        pos, lm = trajectories(args.agents, args.envs, args.steps, it, ls, key)
+        parts = item.split(":")
+        solver = parts.pop(0) if parts[0] in ("cg", "newton") else "newton"
+        jac = parts.pop() if parts[-1] in ("sparse", "dense") else "auto"
+        it, ls = (int(x) for x in parts[0].split("x"))
+        pos, lm = trajectories(args.agents, args.envs, args.steps, it, ls, key, solver, jac)
         d = np.abs(pos - ref_pos).max(-1)  # [T, E, A]
         moved = int(np.sum(d.max(axis=(0, 2)) > 1e-6))
-        print(f"| {it} x {ls} | {d.max():.2e} | {moved} of {args.envs} | {np.abs(lm - ref_lm).max():.2e} | "
+        print(f"| {item.replace(':', ' ').replace('x', ' x ')} | {d.max():.2e} | {moved} of {args.envs} | {np.abs(lm - ref_lm).max():.2e} | "
               f"{pos[..., 2].min():.4f} |", flush=True)
     print(f"| 8 x 16 (reference) | 0 | 0 | 0 | {ref_pos[..., 2].min():.4f} |")
 
