@@ -219,3 +219,71 @@ def test_landmarks_fall_onto_the_ground():
     np.testing.assert_allclose(pos[:2, 2], [0.03, 0.025], atol=2e-3)
     np.testing.assert_allclose(pos[:, :2], pos0[:, :2], atol=1e-3)
     assert np.isfinite(np.asarray(quat)).all()
+
+
+# -- block Hessian contact solve (contact_solver.py) -----------------------------------------------
+def test_block_hessian_solve_equals_a_dense_solve():
+    """(M + J^T W J)^-1 g with landmark blocks eliminated first = numpy's dense solve (float64 math
+    on a random system of the scene's structure: 4 hub bodies, 4 leaves coupled to the hub only)."""
+    from envs.maqc import contact_solver
+
+    rng = np.random.default_rng(0)
+    plan = contact_solver.BlockPlan(hub=24, leaves=(24, 30, 36, 42))
+    mass = np.zeros((48, 48))
+    for b in range(8):
+        a = rng.normal(size=(6, 6))
+        mass[6 * b : 6 * b + 6, 6 * b : 6 * b + 6] = a @ a.T + 0.1 * np.eye(6)
+    jac = np.zeros((60, 48))
+    for r in range(60):  # each row: a hub body, optionally with one leaf (never two leaves)
+        hub = rng.integers(0, 4)
+        jac[r, 6 * hub : 6 * hub + 6] = rng.normal(size=6)
+        if r % 3:
+            leaf = rng.integers(4, 8)
+            jac[r, 6 * leaf : 6 * leaf + 6] = rng.normal(size=6)
+    weight = rng.uniform(0, 5, size=60) * (rng.uniform(size=60) > 0.3)  # inactive rows weigh 0
+    g = rng.normal(size=48)
+    want = np.linalg.solve(mass + jac.T @ (weight[:, None] * jac), g)
+    got = contact_solver.hessian_solve(*(jnp.asarray(x, jnp.float32) for x in (mass, jac, weight, g)), plan)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=2e-3, atol=2e-4 * np.abs(want).max())
+
+
+def test_block_contact_solve_matches_mjx_forward():
+    """The env's forward pass with the block solve gives mjx.forward's accelerations and
+    constraint forces on states of a vision-scene rollout (drones crash, landmarks rest)."""
+    from mujoco import mjx
+
+    from envs.maqc import contact_solver
+
+    env = envs.make("flock", 4, "PID", obs="kin", landmarks=True)
+    assert env.block_plan == contact_solver.BlockPlan(hub=24, leaves=(24, 30, 36, 42))
+    s = jax.vmap(env.reset)(jax.random.split(KEY, 4))
+    step = jax.jit(env.step_batch)
+    ref = jax.jit(jax.vmap(lambda d: mjx.forward(env.mjx_model, d)))
+    new = jax.jit(jax.vmap(lambda d: contact_solver.forward(env.mjx_model, d, env.block_plan)))
+    key = jax.random.PRNGKey(5)
+    active = 0
+    for t in range(40):
+        key, k = jax.random.split(key)
+        s = step(s, jax.random.uniform(k, (4, 4, 3), minval=-1.0, maxval=1.0))
+        if t % 8 == 7:
+            a, b = ref(s.data), new(s.data)
+            active += int(np.sum(np.asarray(a._impl.efc_force) != 0))
+            for name in ("qacc", "qfrc_constraint"):
+                x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+                np.testing.assert_allclose(y, x, atol=2e-5 * np.abs(x).max(), err_msg=name)
+    assert active > 0  # contacts were being solved
+
+
+def test_block_plan_only_where_it_holds():
+    """No plan (mjx.forward is used) without landmarks, with contact_solve='mjx', or if two
+    landmarks could touch (their blocks would couple)."""
+    from envs.maqc import contact_solver
+
+    assert envs.make("flock", 4, "PID", obs="kin").block_plan is None
+    assert envs.make("flock", 4, "PID", obs="kin", landmarks=True, contact_solve="mjx").block_plan is None
+    env = envs.make("flock", 2, "PID", obs="kin", landmarks=True)
+    assert contact_solver.plan_for(env.mj_model, 2) == env.block_plan != None  # noqa: E711
+    env.mj_model.geom("cube_small").conaffinity = 6  # now the cube meets the other landmarks
+    assert contact_solver.plan_for(env.mj_model, 2) is None
+    with pytest.raises(ValueError, match="contact_solve='dense'.*'blocks'"):
+        envs.make("flock", 2, "PID", contact_solve="dense")

@@ -19,7 +19,7 @@ from flax import struct
 from jax import Array
 from mujoco import mjx
 
-from envs.maqc import rotation as rot
+from envs.maqc import contact_solver, rotation as rot
 from envs.maqc.constants import CF2X
 
 PHYSICS_MODES = ("PYB", "DYN", "PYB_GND_DRAG_DW")
@@ -226,7 +226,7 @@ def drones_to_qpos_qvel(s: DroneState, qpos: Array, qvel: Array) -> tuple[Array,
 
 
 def pyb_step_mjx(
-    model: mjx.Model, data: mjx.Data, s: DroneState, rpm: Array, c: CF2X, mode: str = "PYB"
+    model: mjx.Model, data: mjx.Data, s: DroneState, rpm: Array, c: CF2X, mode: str = "PYB", plan=None
 ) -> tuple[mjx.Data, DroneState]:
     """One physics step with contacts resolved by MJX (spec §12: our integrator feeding MJX).
 
@@ -236,7 +236,9 @@ def pyb_step_mjx(
     generalised constraint forces added. In free flight this is exactly §4.1; letting MuJoCo
     integrate the drones too would cost float32 accuracy (its subtree-COM arithmetic couples
     force into torque at 1 ulp of the position, about 1e-5 rad/s per step for J = 1.4e-5).
-    ``s`` must mirror ``data``; drones are bodies 1..A, their dofs come first.
+    ``s`` must mirror ``data``; drones are bodies 1..A, their dofs come first. ``plan`` (a
+    ``contact_solver.BlockPlan``) factorises the Newton Hessian by body blocks; None is
+    ``mjx.forward`` itself.
     """
     a = s.pos.shape[0]
     force, torque = pyb_wrench(s, rpm, c, mode)
@@ -247,7 +249,7 @@ def pyb_step_mjx(
     j = jnp.asarray(c.j_diag, rpm.dtype)
     torque = torque + rot.mat_vec(r, j * _damping(w_b, c.pyb_damping))
     xfrc = data.xfrc_applied.at[1 : a + 1].set(jnp.concatenate([force, torque], axis=-1))
-    data = mjx.forward(model, data.replace(xfrc_applied=xfrc))
+    data = contact_solver.forward(model, data.replace(xfrc_applied=xfrc), plan)
     qfrc_c = data.qfrc_constraint[: 6 * a].reshape(a, 6)  # free joint: world force, body torque
     data = mjx.euler(model, data)
     s = pyb_step(s, rpm, c, mode, contact_force=qfrc_c[:, :3], contact_torque_b=qfrc_c[:, 3:])

@@ -16,11 +16,12 @@ from jax import Array
 from mujoco import mjx
 
 from envs.core import Box, EnvState, Observation, zero_stats
-from envs.maqc import camera, control, dynamics, rotation as rot, scene, tasks
+from envs.maqc import camera, contact_solver, control, dynamics, rotation as rot, scene, tasks
 from envs.maqc.constants import CF2X, DRONE, PID, PIDGains
 
 BACKENDS = ("mjx", "jax")
 OBS_TYPES = ("rgbd", "kin")
+CONTACT_SOLVES = ("blocks", "mjx")
 DEPTH_MODES = ("code", "metric")
 NOISE_MODES = ("none", "shared", "agent")
 
@@ -71,6 +72,10 @@ class MAQCConfig:
     of small batches on a GPU)."""
     ls_iterations: int = 4
     """MJX line-search iterations per Newton iteration."""
+    contact_solve: str = "blocks"
+    """'blocks': MJX's Newton solve with its Hessian factorised by body blocks (landmarks
+    eliminated first, ``contact_solver.py``: the same solution, a quarter-size dense factorisation
+    with landmarks); 'mjx': ``mjx.forward`` as is. Without landmarks both are ``mjx.forward``."""
 
 
 def _check_choice(name: str, value, allowed) -> None:
@@ -105,6 +110,7 @@ def validate(cfg: MAQCConfig) -> None:
     _check_choice("drone_collision", cfg.drone_collision, scene.DRONE_COLLISIONS)
     _check_choice("reward_form", cfg.reward_form, tasks.REWARD_FORMS)
     _check_choice("jacobian", cfg.jacobian, ("auto", "sparse", "dense"))
+    _check_choice("contact_solve", cfg.contact_solve, CONTACT_SOLVES)
     if isinstance(cfg.num_agents, bool) or not isinstance(cfg.num_agents, (int, np.integer)):
         raise ValueError(f"num_agents must be an integer >= 1, got {cfg.num_agents!r}")
     if cfg.num_agents < 1:
@@ -143,6 +149,9 @@ class MAQCEnv:
             )
             self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
             self._geom_drone = jnp.asarray(self.scene_info.geom_drone)
+            self.block_plan = None
+            if cfg.contact_solve == "blocks":
+                self.block_plan = contact_solver.plan_for(self.mj_model, self.num_agents)
         self._init_pos = drone.init_positions(self.num_agents)
         self.vision = cfg.obs == "rgbd"
         self.camera_cfg = camera.CameraConfig(shadows=cfg.shadows)
@@ -269,7 +278,7 @@ class MAQCEnv:
             return drones, data, no_contact
         if data is None:
             return dynamics.pyb_step(drones, rpm, c, cfg.physics), None, no_contact
-        data, drones = dynamics.pyb_step_mjx(self.mjx_model, data, drones, rpm, c, cfg.physics)
+        data, drones = dynamics.pyb_step_mjx(self.mjx_model, data, drones, rpm, c, cfg.physics, self.block_plan)
         contact = dynamics.contact_flags(data, self._geom_drone, self.num_agents)
         return drones, data, contact
 
@@ -279,11 +288,13 @@ class MAQCEnv:
         Returns the new state and the key of this step's observation noise.
         """
         c = self.c
-        ctrl, rpm = self.action_to_rpm(state, action)
+        with jax.named_scope("action_layer"):  # scopes name the kernels in a profile
+            ctrl, rpm = self.action_to_rpm(state, action)
 
         def sub(carry, _):
             drones, data, contact = carry
-            drones, data, hit = self.physics_step(drones, data, rpm)
+            with jax.named_scope("physics"):
+                drones, data, hit = self.physics_step(drones, data, rpm)
             return (drones, data, contact | hit), None
 
         init = (state.drones, state.data, jnp.zeros((self.num_agents,), bool))
@@ -364,7 +375,8 @@ class MAQCEnv:
     def render(self, drones, data) -> Array:
         """Every drone's camera frame of this state: uint8 [A, 48, 64, 4] (float32 with depth='metric')."""
         lm_pos, lm_quat = self.landmark_poses_of(data)
-        frames = camera.render(drones.pos, drones.quat, lm_pos, lm_quat, self.camera_cfg)
+        with jax.named_scope("camera"):
+            frames = camera.render(drones.pos, drones.quat, lm_pos, lm_quat, self.camera_cfg)
         if self.cfg.depth == "metric":
             return camera.metric_frames(frames, self.camera_cfg.far)
         return frames.rgba
