@@ -31,6 +31,8 @@ def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
     ap.add_argument("--obs-noise-std", default="10", help="comma-separated sigmas (one for shared, one per agent)")
     ap.add_argument("--solver-iterations", type=int, default=None, help="MJX contact solver iterations (default 2)")
     ap.add_argument("--ls-iterations", type=int, default=None, help="MJX line-search iterations (default 4)")
+    ap.add_argument("--contact-solve", choices=("mjx", "blocks"), default=None,
+                    help="MJX Newton Hessian: mjx (default) or blocks (by body blocks; faster for small E)")
     ap.add_argument("--iters-per-chunk", type=int, default=None, help="iterations per compiled chunk / console line")
     ap.add_argument("--eval-every", type=int, default=None, help="deterministic evaluation every k iterations (0: never)")
     ap.add_argument("--tensorboard", action="store_true", help="also write TensorBoard events to <run-dir>/tb")
@@ -57,7 +59,7 @@ def main(argv=None) -> int:
         log["tensorboard"] = True
     over = dict(task=args.task.replace("-", "_"), agents=args.agents, action=args.action.upper(), variant=args.variant,
                 seed=args.seed, num_seeds=args.num_seeds, obs_noise=args.obs_noise, obs_noise_std=std)
-    for name in ("total_steps", "solver_iterations", "ls_iterations"):
+    for name in ("total_steps", "solver_iterations", "ls_iterations", "contact_solve"):
         if getattr(args, name) is not None:
             over[name] = getattr(args, name)
     try:

@@ -10,8 +10,8 @@ Variants: ``sphere`` (default env), ``cylinder`` (exact cylinder drone-drone pro
 (no drone-drone pairs, ground contacts only), ``nocontact`` (MJX with contacts disabled),
 ``jax`` (pure-JAX integrator, no MJX), ``landmarks`` (the vision scene's physics: 4 landmarks
 resting on the ground, state observations, no camera), ``landmarks_nopair`` (the same without
-the drone-landmark pairs: what those candidate pairs cost), ``landmarks_mjx`` (the landmarks
-with ``mjx.forward``'s own dense Hessian instead of the block solve).
+the drone-landmark pairs: what those candidate pairs cost), ``landmarks_blocks`` (the landmarks
+with the Newton Hessian factorised by body blocks, ``contact_solve="blocks"``).
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ VARIANTS = {
     "jax": dict(backend="jax"),
     "landmarks": dict(landmarks=True),
     "landmarks_nopair": dict(landmarks=True, _drone_landmark=False),
-    "landmarks_mjx": dict(landmarks=True, contact_solve="mjx"),
+    "landmarks_blocks": dict(landmarks=True, contact_solve="blocks"),
 }
 
 

@@ -35,6 +35,7 @@ def test_paper_preset_is_the_spec_table():
     (dict(task="swarm"), "unknown task"), (dict(variant="sac"), "unknown variant"), (dict(variant="ma2cl"), "not implemented"),
     (dict(agents=0), "agents must be"), (dict(ppo={"num_mini_batch": 3}), "do not divide"),
     (dict(ppo={"num_envs": 100000}), "rollout buffer needs"), (dict(action="XYZ"), "action layer"),
+    (dict(contact_solve="dense"), "contact_solve='dense'"),
 ])
 def test_validate_names_the_problem(bad, match):
     with pytest.raises(config.ConfigError, match=match):
@@ -174,6 +175,6 @@ def test_train_config_env_defaults_are_the_envs_own():
     from envs.maqc.env import MAQCConfig
 
     cfg, env_cfg = config.TrainConfig(), MAQCConfig()
-    for name in ("render_every", "solver_iterations", "ls_iterations", "obs_noise"):
+    for name in ("render_every", "solver_iterations", "ls_iterations", "obs_noise", "contact_solve"):
         assert getattr(cfg, name) == getattr(env_cfg, name), name
     assert tuple(cfg.obs_noise_std) == tuple(env_cfg.obs_noise_std)

@@ -102,6 +102,9 @@ class TrainConfig:
     """MJX contact solver (Newton) iterations of the env; see ``envs.MAQCConfig``."""
     ls_iterations: int = 4
     """MJX line-search iterations per Newton iteration."""
+    contact_solve: str = "mjx"
+    """'mjx' or 'blocks' (the env's Newton Hessian by body blocks: faster for small batches such
+    as the paper preset's 20 envs, slower for thousands); see ``envs.MAQCConfig``."""
     ppo: PPOConfig = PPOConfig()
     repr: ReprConfig = ReprConfig()
     log: LogConfig = LogConfig()
@@ -229,6 +232,8 @@ def validate(cfg: TrainConfig) -> None:
     _positive_int("num_seeds", cfg.num_seeds)
     for name in ("render_every", "solver_iterations", "ls_iterations"):
         _positive_int(name, getattr(cfg, name))
+    if cfg.contact_solve not in ("mjx", "blocks"):
+        raise ConfigError(f"contact_solve={cfg.contact_solve!r} is not valid; allowed values: 'mjx', 'blocks'")
     for name in ("num_envs", "num_steps", "ppo_epoch", "num_mini_batch"):
         _positive_int(f"ppo.{name}", getattr(cfg.ppo, name))
     for name in ("iters_per_chunk", "eval_episodes"):

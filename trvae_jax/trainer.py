@@ -71,7 +71,8 @@ def make_optimizer(cfg: TrainConfig, groups: tuple[str, ...]) -> optax.GradientT
 
 def make_env(cfg: TrainConfig, auto_reset: bool = True):
     obs = "rgbd" if cfg.pixels else "kin"
-    opts = dict(obs=obs, solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations)
+    opts = dict(obs=obs, solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations,
+                contact_solve=cfg.contact_solve)
     if cfg.pixels:
         opts.update(render_every=cfg.render_every, obs_noise=cfg.obs_noise, obs_noise_std=tuple(cfg.obs_noise_std))
     return envs.make(cfg.task_name, cfg.agents, cfg.action.upper(), auto_reset=auto_reset, **opts)

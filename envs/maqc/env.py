@@ -72,10 +72,11 @@ class MAQCConfig:
     of small batches on a GPU)."""
     ls_iterations: int = 4
     """MJX line-search iterations per Newton iteration."""
-    contact_solve: str = "blocks"
-    """'blocks': MJX's Newton solve with its Hessian factorised by body blocks (landmarks
-    eliminated first, ``contact_solver.py``: the same solution, a quarter-size dense factorisation
-    with landmarks); 'mjx': ``mjx.forward`` as is. Without landmarks both are ``mjx.forward``."""
+    contact_solve: str = "mjx"
+    """'mjx': ``mjx.forward`` as is; 'blocks': MJX's Newton solve with its Hessian factorised by
+    body blocks (landmarks eliminated first, ``contact_solver.py``; the same solution). With
+    landmarks on an H100, 'blocks' made the physics 11 % faster at 20 envs and 12 % slower at
+    8192 (docs/benchmarks.md). Without landmarks both are ``mjx.forward``."""
 
 
 def _check_choice(name: str, value, allowed) -> None:
