@@ -228,7 +228,7 @@ def test_block_hessian_solve_equals_a_dense_solve():
     from envs.maqc import contact_solver
 
     rng = np.random.default_rng(0)
-    plan = contact_solver.BlockPlan(hub=24, leaves=(24, 30, 36, 42))
+    plan = contact_solver.BlockPlan(hub=24, num_leaves=4)
     mass = np.zeros((48, 48))
     for b in range(8):
         a = rng.normal(size=(6, 6))
@@ -255,7 +255,7 @@ def test_block_contact_solve_matches_mjx_forward():
     from envs.maqc import contact_solver
 
     env = envs.make("flock", 4, "PID", obs="kin", landmarks=True, contact_solve="blocks")
-    assert env.block_plan == contact_solver.BlockPlan(hub=24, leaves=(24, 30, 36, 42))
+    assert env.block_plan == contact_solver.BlockPlan(hub=24, num_leaves=4)
     s = jax.vmap(env.reset)(jax.random.split(KEY, 4))
     step = jax.jit(env.step_batch)
     ref = jax.jit(jax.vmap(lambda d: mjx.forward(env.mjx_model, d)))

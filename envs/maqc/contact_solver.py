@@ -38,7 +38,7 @@ class BlockPlan:
     """Static dof layout: a dense hub (the drones) and leaf bodies coupled to the hub only."""
 
     hub: int  # the first `hub` dofs form the dense block
-    leaves: tuple[int, ...]  # first dof of each 6-dof leaf body: hub, hub + 6, ... up to nv
+    num_leaves: int  # 6-dof leaf bodies, one after the other from dof `hub` on
 
 
 def plan_for(mj_model: mujoco.MjModel, hub_bodies: int) -> BlockPlan | None:
@@ -64,7 +64,7 @@ def plan_for(mj_model: mujoco.MjModel, hub_bodies: int) -> BlockPlan | None:
     leaf = bodies > hub_bodies
     if np.any(leaf[:, 0] & leaf[:, 1] & (bodies[:, 0] != bodies[:, 1])):
         return None
-    return BlockPlan(hub=6 * hub_bodies, leaves=tuple(6 * (b - 1) for b in range(hub_bodies + 1, m.nbody)))
+    return BlockPlan(hub=6 * hub_bodies, num_leaves=nb - hub_bodies)
 
 
 def _sym(a):
@@ -100,11 +100,11 @@ def hessian_solve(mass: jax.Array, jac: jax.Array, weight: jax.Array, rhs: jax.A
     mass [nv, nv] (block diagonal), jac [nefc, nv], weight [nefc], rhs [nv]; the leaves are the
     6-dof blocks after the hub's ``plan.hub`` dofs.
     """
-    h, n_leaf = plan.hub, len(plan.leaves)
+    h, n_leaf = plan.hub, plan.num_leaves
     j_hub, jw_hub = jac[:, :h], jac[:, :h] * weight[:, None]
     j_leaf = jac[:, h:].reshape(-1, n_leaf, 6)  # [nefc, L, 6]
     h_hub = _sym(mass[:h, :h] + jw_hub.T @ j_hub)  # [h, h]
-    m_leaf = jnp.stack([mass[s : s + 6, s : s + 6] for s in plan.leaves])  # [L, 6, 6]
+    m_leaf = jnp.stack([mass[s : s + 6, s : s + 6] for s in range(h, h + 6 * n_leaf, 6)])  # [L, 6, 6]
     h_leaf = _sym(m_leaf + jnp.einsum("rli,r,rlj->lij", j_leaf, weight, j_leaf))
     h_cross = jnp.einsum("rli,rh->lih", j_leaf, jw_hub)  # [L, 6, h]: leaf rows, hub columns
     g_leaf = rhs[h:].reshape(n_leaf, 6)
