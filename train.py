@@ -12,7 +12,7 @@ import sys
 
 
 def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
-    from trvae_jax.config import PRESETS, VARIANTS
+    from trvae_jax.config import CONTACT_SOLVES, PRESETS, VARIANTS
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--task", default="flock", help="flock or leader-follower")
@@ -31,7 +31,7 @@ def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
     ap.add_argument("--obs-noise-std", default="10", help="comma-separated sigmas (one for shared, one per agent)")
     ap.add_argument("--solver-iterations", type=int, default=None, help="MJX contact solver iterations (default 2)")
     ap.add_argument("--ls-iterations", type=int, default=None, help="MJX line-search iterations (default 4)")
-    ap.add_argument("--contact-solve", choices=("mjx", "blocks"), default=None,
+    ap.add_argument("--contact-solve", choices=CONTACT_SOLVES, default=None,
                     help="MJX Newton Hessian: mjx (default) or blocks (by body blocks; faster for small E)")
     ap.add_argument("--iters-per-chunk", type=int, default=None, help="iterations per compiled chunk / console line")
     ap.add_argument("--eval-every", type=int, default=None, help="deterministic evaluation every k iterations (0: never)")

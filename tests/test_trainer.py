@@ -172,9 +172,10 @@ def test_policy_export_acts_like_the_trainer(tiny_trainer, tmp_path):
 
 def test_train_config_env_defaults_are_the_envs_own():
     """config.py stays free of the MJX import, so it repeats these env defaults: keep them equal."""
-    from envs.maqc.env import MAQCConfig
+    from envs.maqc.env import CONTACT_SOLVES, MAQCConfig
 
     cfg, env_cfg = config.TrainConfig(), MAQCConfig()
     for name in ("render_every", "solver_iterations", "ls_iterations", "obs_noise", "contact_solve"):
         assert getattr(cfg, name) == getattr(env_cfg, name), name
     assert tuple(cfg.obs_noise_std) == tuple(env_cfg.obs_noise_std)
+    assert config.CONTACT_SOLVES == CONTACT_SOLVES

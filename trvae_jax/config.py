@@ -14,6 +14,7 @@ from typing import Any
 VARIANTS = ("trvae", "vae", "ae", "pixels", "truestate")
 PLANNED_VARIANTS = {"ma2cl": "the MA2CL auxiliary loss (spec §10.1) is not implemented yet"}
 TASK_STEPS = {"flock": 2_000_000, "leader_follower": 1_000_000}  # paper Sec. 5.1
+CONTACT_SOLVES = ("mjx", "blocks")  # envs.maqc.env.CONTACT_SOLVES (this module avoids the MJX import)
 
 
 class ConfigError(ValueError):
@@ -232,8 +233,9 @@ def validate(cfg: TrainConfig) -> None:
     _positive_int("num_seeds", cfg.num_seeds)
     for name in ("render_every", "solver_iterations", "ls_iterations"):
         _positive_int(name, getattr(cfg, name))
-    if cfg.contact_solve not in ("mjx", "blocks"):
-        raise ConfigError(f"contact_solve={cfg.contact_solve!r} is not valid; allowed values: 'mjx', 'blocks'")
+    if cfg.contact_solve not in CONTACT_SOLVES:
+        raise ConfigError(f"contact_solve={cfg.contact_solve!r} is not valid; allowed values: "
+                          + ", ".join(map(repr, CONTACT_SOLVES)))
     for name in ("num_envs", "num_steps", "ppo_epoch", "num_mini_batch"):
         _positive_int(f"ppo.{name}", getattr(cfg.ppo, name))
     for name in ("iters_per_chunk", "eval_episodes"):

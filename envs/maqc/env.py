@@ -21,7 +21,7 @@ from envs.maqc.constants import CF2X, DRONE, PID, PIDGains
 
 BACKENDS = ("mjx", "jax")
 OBS_TYPES = ("rgbd", "kin")
-CONTACT_SOLVES = ("blocks", "mjx")
+CONTACT_SOLVES = ("mjx", "blocks")
 DEPTH_MODES = ("code", "metric")
 NOISE_MODES = ("none", "shared", "agent")
 
@@ -135,6 +135,7 @@ class MAQCEnv:
         self.dtype = jnp.asarray(1.0).dtype  # float32, or float64 under jax_enable_x64
         self.landmarks = bool(cfg.landmarks) if cfg.landmarks is not None else cfg.obs != "kin"
         self._uses_mjx = cfg.backend == "mjx"
+        self.block_plan = None  # contact_solver.BlockPlan with contact_solve='blocks' where it fits
         if self._uses_mjx:
             jac = cfg.jacobian
             if jac == "auto":
@@ -150,7 +151,6 @@ class MAQCEnv:
             )
             self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
             self._geom_drone = jnp.asarray(self.scene_info.geom_drone)
-            self.block_plan = None
             if cfg.contact_solve == "blocks":
                 self.block_plan = contact_solver.plan_for(self.mj_model, self.num_agents)
         self._init_pos = drone.init_positions(self.num_agents)
