@@ -4,7 +4,7 @@ Runs one warm call of a workload under ``jax.profiler.trace(..., create_perfetto
 and sums the device-side events of the trace (no TensorBoard needed), by kernel name and by
 *scope*: each kernel's HLO instruction is looked up in the compiled program, whose metadata
 names the JAX scopes it came from (the env's ``action_layer`` / ``physics`` / ``camera``, MJX's
-own ``fwd_position`` / ``solve`` / ..., and, with ``--scopes`` (default), the MJX stages and
+own ``fwd_position`` / ``solve`` / ..., and, unless ``--no-scopes``, the MJX stages and
 collision routines wrapped in scopes by this tool: ``kinematics``, ``crb``, ``factor_m``,
 ``collision/plane_cylinder``, ``make_constraint``, ``solve/_linesearch``, ...):
 
@@ -56,12 +56,14 @@ def instrument_mjx():
     from mujoco.mjx._src import collision_driver, constraint, passive, smooth, solver
 
     def scoped(fn, name=None):
+        name = name or fn.__name__
+        SCOPES.add(name)
         if getattr(fn, "_profile_scoped", False):
             return fn
 
         @functools.wraps(fn)  # keeps attributes MJX reads (a collision routine's ncon)
         def wrapper(*a, **k):
-            with jax.named_scope(name or fn.__name__):
+            with jax.named_scope(name):
                 return fn(*a, **k)
 
         wrapper._profile_scoped = True
@@ -72,24 +74,17 @@ def instrument_mjx():
                        (solver, ("_linesearch", "_update_constraint", "_update_gradient"))):
         for name in names:
             setattr(mod, name, scoped(getattr(mod, name)))
-    create = solver.Context.create
-    if not getattr(create, "_profile_scoped", False):
-        solver.Context.create = classmethod(scoped(create.__func__, "context_create"))
+    solver.Context.create = classmethod(scoped(solver.Context.create.__func__, "context_create"))
     funcs = collision_driver._COLLISION_FUNC
-    pair_names = set()
     for key, fn in list(funcs.items()):
-        pair = "_".join(getattr(t, "name", str(t)).lower() for t in key)  # e.g. plane_cylinder
-        funcs[key] = scoped(fn, pair)
-        pair_names.add(pair)
-    SCOPES.update({"kinematics", "com_pos", "camlight", "crb", "factor_m", "transmission", "com_vel", "rne",
-                   "collision", "make_constraint", "passive", "_linesearch", "_update_constraint",
-                   "_update_gradient", "context_create"})
-    SCOPES.update(pair_names)
+        funcs[key] = scoped(fn, "_".join(getattr(t, "name", str(t)).lower() for t in key))  # e.g. plane_cylinder
 
 
 # Path components of an op_name that count as scopes (the rest are primitives and jit wrappers).
-SCOPES = {"action_layer", "physics", "camera", "primary_drones", "primary_landmarks", "shadows", "forward", "fwd_position", "fwd_velocity", "fwd_actuation",
-          "fwd_acceleration", "solve", "euler", "sensor_pos", "sensor_vel", "sensor_acc"}
+# instrument_mjx adds the names it wraps.
+SCOPES = {"action_layer", "physics", "camera", "primary_drones", "primary_landmarks", "shadows",
+          "forward", "fwd_position", "fwd_velocity", "fwd_actuation", "fwd_acceleration", "solve", "euler",
+          "sensor_pos", "sensor_vel", "sensor_acc"}
 
 
 def op_names(hlo_text):
