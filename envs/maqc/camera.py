@@ -171,11 +171,13 @@ def _box(o, d, centre, half, light):
     """Axis-aligned box: slab test; n . l of the entry face (the axis that set the entry)."""
     lo, hi, nl = [], [], []
     for i in range(3):
+        # The slab's two planes are at t = (c - o) / d -+ h / |d|: their midpoint and half-width,
+        # so no min / max is needed to order them (fewer operations per pixel and box).
         inv = _safe_inv(d[i])
-        t1 = (centre[i] - half[i] - o[i]) * inv
-        t2 = (centre[i] + half[i] - o[i]) * inv
-        lo.append(jnp.minimum(t1, t2))
-        hi.append(jnp.maximum(t1, t2))
+        mid = (centre[i] - o[i]) * inv
+        half_t = half[i] * jnp.abs(inv)
+        lo.append(mid - half_t)
+        hi.append(mid + half_t)
         nl.append(-jnp.sign(d[i]) * light[i])
     t0 = jnp.maximum(jnp.maximum(lo[0], lo[1]), lo[2])
     t1 = jnp.minimum(jnp.minimum(hi[0], hi[1]), hi[2])
