@@ -12,6 +12,7 @@ as ``bench/env_throughput.py``. Compile time is reported separately from the ste
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -62,8 +63,10 @@ def bench_camera(num_envs, n, batches, repeats, shadows=True):
     return compile_s, num_envs * n * batches / dt
 
 
-def bench_env(num_envs, n, steps, repeats, **opts):
+def bench_env(num_envs, n, steps, repeats, hub_solve=None, **opts):
     env = envs.make("flock", n, "PID", auto_reset=True, **opts)
+    if hub_solve and env.block_plan:  # with contact_solve=blocks: how the drones' block is factorised
+        env.block_plan = dataclasses.replace(env.block_plan, hub_solve=hub_solve)
     step = env.step_batch
 
     def run(s):
@@ -94,6 +97,7 @@ def main(argv=None):
     ap.add_argument("--json", default=None, help="append results as JSON lines to this file")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="env option for the env bench, e.g. --set jacobian=sparse --set contact_solve=mjx")
+    ap.add_argument("--hub-solve", default=None, help="with --set contact_solve=blocks: library or blocked")
     args = ap.parse_args(argv)
     opts = {}
     for item in args.set:
@@ -113,7 +117,7 @@ def main(argv=None):
                         sps, note = fps / n, ""
                     else:
                         steps = max(4, min(100, 50_000 // (e * n)))
-                        comp, sps, ok = bench_env(e, n, steps, args.repeats, **opts)
+                        comp, sps, ok = bench_env(e, n, steps, args.repeats, args.hub_solve, **opts)
                         fps, note = sps * n / 2, "" if ok else " (non-finite!)"  # new frames every 2nd step
                 except Exception as err:  # report and go on (e.g. out of memory)
                     print(f"| {what} | {n} | {e} | failed: {type(err).__name__}: {str(err)[:80]} | | |", flush=True)

@@ -11,12 +11,15 @@ Variants: ``sphere`` (default env), ``cylinder`` (exact cylinder drone-drone pro
 ``jax`` (pure-JAX integrator, no MJX), ``landmarks`` (the vision scene's physics: 4 landmarks
 resting on the ground, state observations, no camera), ``landmarks_nopair`` (the same without
 the drone-landmark pairs: what those candidate pairs cost), ``landmarks_blocks`` (the landmarks
-with the Newton Hessian factorised by body blocks, ``contact_solve="blocks"``).
+with the Newton Hessian factorised by body blocks, ``contact_solve="blocks"``; the hub's Cholesky
+by the solver library), ``landmarks_blocked`` (the same with the hub factorised 6 x 6 block by
+block, ``BlockPlan.hub_solve="blocked"``).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -38,6 +41,7 @@ VARIANTS = {
     "landmarks": dict(landmarks=True),
     "landmarks_nopair": dict(landmarks=True, _drone_landmark=False),
     "landmarks_blocks": dict(landmarks=True, contact_solve="blocks"),
+    "landmarks_blocked": dict(landmarks=True, contact_solve="blocks", _hub_solve="blocked"),
 }
 
 
@@ -49,7 +53,10 @@ def _reput(env):
 
     env.mjx_model = mjx.put_model(env.mj_model, impl="jax")
     if env.cfg.contact_solve == "blocks":
+        hub_solve = env.block_plan.hub_solve if env.block_plan else "library"
         env.block_plan = contact_solver.plan_for(env.mj_model, env.num_agents)
+        if env.block_plan:
+            env.block_plan = dataclasses.replace(env.block_plan, hub_solve=hub_solve)
     return env
 
 
@@ -58,6 +65,7 @@ def make_env(task, n, action, variant, jacobian):
     opts.setdefault("obs", "kin")  # state observations: physics throughput (the camera has its own bench)
     contacts = opts.pop("_contacts", True)
     drone_landmark = opts.pop("_drone_landmark", True)
+    hub_solve = opts.pop("_hub_solve", None)
     if opts.get("backend") != "jax":
         opts["jacobian"] = jacobian
     env = envs.make(task, n, action, **opts)
@@ -72,6 +80,8 @@ def make_env(task, n, action, variant, jacobian):
         for name in LANDMARK_NAMES:
             env.mj_model.geom(name).conaffinity = 0
         _reput(env)
+    if hub_solve:
+        env.block_plan = dataclasses.replace(env.block_plan, hub_solve=hub_solve)
     return env
 
 

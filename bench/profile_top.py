@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import functools
 import glob
 import gzip
@@ -108,8 +109,8 @@ def scope_of(op_name, depth):
     return "/".join(path[-depth:]) if path else "(outside the named scopes)"
 
 
-def workload(what, e, n, steps, pairs):
-    """(jitted fn, args) of one call of the workload."""
+def workload(what, e, n, steps, pairs, opts=None, hub_solve=None):
+    """(jitted fn, args) of one call of the workload; ``opts``: env options (env, rollout)."""
     if what == "camera":
         lm_pos = jnp.asarray(LANDMARK_INIT_POS, jnp.float32)
         lm_quat = jnp.tile(jnp.asarray([0.0, 0.0, 0.0, 1.0]), (4, 1))
@@ -118,7 +119,9 @@ def workload(what, e, n, steps, pairs):
         quat = rot.quat_from_euler(0.3 * jax.random.normal(k2, (e, n, 3)))
         fn = jax.jit(lambda p, q: jnp.sum(jax.vmap(lambda a, b: camera.render(a, b, lm_pos, lm_quat))(p, q).rgba[..., 3].astype(jnp.uint32)))
         return fn, (pos, quat)
-    env = envs.make("flock", n, "PID", auto_reset=True)
+    env = envs.make("flock", n, "PID", auto_reset=True, **(opts or {}))
+    if hub_solve and env.block_plan:
+        env.block_plan = dataclasses.replace(env.block_plan, hub_solve=hub_solve)
     s0 = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), e))
     if what == "env":
         def run(s):
@@ -186,10 +189,13 @@ def main(argv=None):
     ap.add_argument("--depth", type=int, default=3, help="scope path components kept per row")
     ap.add_argument("--no-scopes", action="store_true", help="leave MJX's stages unwrapped")
     ap.add_argument("--host", action="store_true", help="CPU backend: sum the thunks' host events")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="env option, e.g. contact_solve=blocks")
+    ap.add_argument("--hub-solve", default=None, help="with --set contact_solve=blocks: library or blocked")
     args = ap.parse_args(argv)
     if not args.no_scopes:
         instrument_mjx()
-    fn, fargs = workload(args.what, args.envs, args.agents, args.steps, args.pairs)
+    opts = {k: int(v) if v.isdigit() else v for k, _, v in (item.partition("=") for item in args.set)}
+    fn, fargs = workload(args.what, args.envs, args.agents, args.steps, args.pairs, opts, args.hub_solve)
     t0 = time.perf_counter()
     compiled = fn.lower(*fargs).compile()
     names = op_names(compiled.as_text())

@@ -222,13 +222,15 @@ def test_landmarks_fall_onto_the_ground():
 
 
 # -- block Hessian contact solve (contact_solver.py) -----------------------------------------------
-def test_block_hessian_solve_equals_a_dense_solve():
+@pytest.mark.parametrize("hub_solve", ["library", "blocked"])
+def test_block_hessian_solve_equals_a_dense_solve(hub_solve):
     """(M + J^T W J)^-1 g with landmark blocks eliminated first = numpy's dense solve (float64 math
-    on a random system of the scene's structure: 4 hub bodies, 4 leaves coupled to the hub only)."""
+    on a random system of the scene's structure: 4 hub bodies, 4 leaves coupled to the hub only),
+    with the hub factorised by the library or block by block."""
     from envs.maqc import contact_solver
 
     rng = np.random.default_rng(0)
-    plan = contact_solver.BlockPlan(hub=24, num_leaves=4)
+    plan = contact_solver.BlockPlan(hub=24, num_leaves=4, hub_solve=hub_solve)
     mass = np.zeros((48, 48))
     for b in range(8):
         a = rng.normal(size=(6, 6))

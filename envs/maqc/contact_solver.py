@@ -29,7 +29,7 @@ import mujoco
 import numpy as np
 from jax.scipy.linalg import cho_factor, cho_solve
 from mujoco import mjx
-from mujoco.mjx._src import collision_driver, math as mjx_math, sensor, solver as mjx_solver, support
+from mujoco.mjx._src import collision_driver, constraint, math as mjx_math, sensor, smooth, solver as mjx_solver, support
 from mujoco.mjx._src.types import ConeType, DisableBit, SolverType
 
 
@@ -39,6 +39,7 @@ class BlockPlan:
 
     hub: int  # the first `hub` dofs form the dense block
     num_leaves: int  # 6-dof leaf bodies, one after the other from dof `hub` on
+    hub_solve: str = "library"  # the hub's Cholesky: "library" (cuSOLVER / LAPACK) or "blocked" (6 x 6 blocks)
 
 
 def plan_for(mj_model: mujoco.MjModel, hub_bodies: int) -> BlockPlan | None:
@@ -71,9 +72,10 @@ def _sym(a):
     return 0.5 * (a + jnp.swapaxes(a, -1, -2))
 
 
-def _small_cholesky_solve(a: jax.Array, b: jax.Array) -> jax.Array:
-    """``a^-1 b`` for a stack of small SPD matrices a [L, n, n], b [L, n, k], written out element
-    by element (n = 6 here), so XLA fuses it instead of calling a solver library per 6 x 6 block."""
+def _small_cholesky(a: jax.Array) -> list:
+    """Lower Cholesky factor of a stack of small SPD matrices a [L, n, n] as a list of rows of
+    [L] entries, written out element by element (n = 6 here) so that XLA fuses it instead of
+    calling a solver library per 6 x 6 block."""
     n = a.shape[-1]
     low = [[None] * n for _ in range(n)]
     for j in range(n):
@@ -83,39 +85,90 @@ def _small_cholesky_solve(a: jax.Array, b: jax.Array) -> jax.Array:
         for i in range(j + 1, n):
             off = a[:, i, j] - sum(low[i][k] * low[j][k] for k in range(j)) if j else a[:, i, j]
             low[i][j] = off * inv
+    return low
+
+
+def _forward_sub(low: list, b: jax.Array) -> jax.Array:
+    """``L^-1 b`` for the factor of ``_small_cholesky`` and b [L, n, k]."""
     y = []
-    for i in range(n):  # L y = b
+    for i in range(len(low)):
         acc = b[:, i] - sum(low[i][k][:, None] * y[k] for k in range(i)) if i else b[:, i]
         y.append(acc / low[i][i][:, None])
+    return jnp.stack(y, axis=1)
+
+
+def _back_sub(low: list, y: jax.Array) -> jax.Array:
+    """``L^-T y`` for the factor of ``_small_cholesky`` and y [L, n, k]."""
+    n = len(low)
     x = [None] * n
-    for i in reversed(range(n)):  # L^T x = y
-        acc = y[i] - sum(low[k][i][:, None] * x[k] for k in range(i + 1, n)) if i < n - 1 else y[i]
+    for i in reversed(range(n)):
+        acc = y[:, i] - sum(low[k][i][:, None] * x[k] for k in range(i + 1, n)) if i < n - 1 else y[:, i]
         x[i] = acc / low[i][i][:, None]
     return jnp.stack(x, axis=1)
+
+
+def _small_cholesky_solve(a: jax.Array, b: jax.Array) -> jax.Array:
+    """``a^-1 b`` for a stack of small SPD matrices a [L, n, n], b [L, n, k]."""
+    low = _small_cholesky(a)
+    return _back_sub(low, _forward_sub(low, b))
+
+
+def _blocked_cholesky_solve(a: jax.Array, b: jax.Array, size: int = 6) -> jax.Array:
+    """``a^-1 b`` for one SPD matrix a [n, n] (n a multiple of ``size``), b [n]: a right-looking
+    block Cholesky whose diagonal blocks use the element-wise code above and whose panel and
+    trailing updates are matrix products (a handful of fused kernels per block column)."""
+    factors, panels = [], []  # per block column k: L_kk, and the panel below it (L_ik for i > k)
+    trailing = a
+    for k in range(a.shape[0] // size):
+        low = _small_cholesky(trailing[None, :size, :size])
+        panel = jnp.swapaxes(_forward_sub(low, trailing[None, :size, size:])[0], 0, 1)  # A_ik L_kk^-T
+        trailing = trailing[size:, size:] - panel @ panel.T
+        factors.append(low)
+        panels.append(panel)
+    y, rest = [], b
+    for low, panel in zip(factors, panels):  # L y = b
+        y.append(_forward_sub(low, rest[None, :size, None])[0, :, 0])
+        rest = rest[size:] - panel @ y[-1]
+    x = []
+    for low, panel, y_k in reversed(list(zip(factors, panels, y))):  # L^T x = y
+        x_rest = jnp.concatenate(x[::-1]) if x else jnp.zeros((0,), b.dtype)
+        x.append(_back_sub(low, (y_k - panel.T @ x_rest)[None, :, None])[0, :, 0])
+    return jnp.concatenate(x[::-1])
+
+
+def _gather_blocks(hess: jax.Array, plan: BlockPlan):
+    """The blocks of ``hess`` that the elimination reads: hub [h, h], leaf diagonals [L, 6, 6] and
+    leaf-hub couplings [L, 6, h] (the leaf-leaf blocks are zero by the plan's guard)."""
+    h, n_leaf = plan.hub, plan.num_leaves
+    leaf_rows = hess[h:]  # [6L, nv]
+    h_leaf = jnp.stack([leaf_rows[6 * i : 6 * i + 6, h + 6 * i : h + 6 * i + 6] for i in range(n_leaf)])
+    return hess[:h, :h], h_leaf, leaf_rows[:, :h].reshape(n_leaf, 6, h)
 
 
 def hessian_solve(mass: jax.Array, jac: jax.Array, weight: jax.Array, rhs: jax.Array, plan: BlockPlan) -> jax.Array:
     """``(M + J^T diag(w) J)^{-1} rhs`` by eliminating the leaf blocks first.
 
     mass [nv, nv] (block diagonal), jac [nefc, nv], weight [nefc], rhs [nv]; the leaves are the
-    6-dof blocks after the hub's ``plan.hub`` dofs.
+    6-dof blocks after the hub's ``plan.hub`` dofs. The Hessian is formed by one matrix product, as
+    MJX does; every later step is a matrix product or element-wise code on 6 x 6 blocks, so that a
+    batch of envs compiles to batched GEMMs and fused loops, not reductions over transposed slices.
     """
     h, n_leaf = plan.hub, plan.num_leaves
-    j_hub, jw_hub = jac[:, :h], jac[:, :h] * weight[:, None]
-    j_leaf = jac[:, h:].reshape(-1, n_leaf, 6)  # [nefc, L, 6]
-    h_hub = _sym(mass[:h, :h] + jw_hub.T @ j_hub)  # [h, h]
-    m_leaf = jnp.stack([mass[s : s + 6, s : s + 6] for s in range(h, h + 6 * n_leaf, 6)])  # [L, 6, 6]
-    h_leaf = _sym(m_leaf + jnp.einsum("rli,r,rlj->lij", j_leaf, weight, j_leaf))
-    h_cross = jnp.einsum("rli,rh->lih", j_leaf, jw_hub)  # [L, 6, h]: leaf rows, hub columns
+    hess = mass + (jac.T * weight) @ jac
+    h_hub, h_leaf, h_cross = _gather_blocks(_sym(hess), plan)
     g_leaf = rhs[h:].reshape(n_leaf, 6)
     # Leaf solves: H_ll^-1 [H_lh | g_l], one multi-right-hand-side solve per leaf.
     x = _small_cholesky_solve(h_leaf, jnp.concatenate([h_cross, g_leaf[..., None]], -1))
-    x_cross, y_leaf = x[..., :h], x[..., h]  # [L, 6, h], [L, 6]
-    schur = _sym(h_hub - jnp.einsum("lih,lik->hk", h_cross, x_cross))
-    g_hub = rhs[:h] - jnp.einsum("lih,li->h", h_cross, y_leaf)
-    x_hub = cho_solve(cho_factor(schur, lower=True), g_hub)
-    x_leaf = y_leaf - jnp.einsum("lih,h->li", x_cross, x_hub)
-    return jnp.concatenate([x_hub, x_leaf.reshape(-1)])
+    x_cross, y_leaf = x[..., :h].reshape(6 * n_leaf, h), x[..., h].reshape(6 * n_leaf)
+    h_cross = h_cross.reshape(6 * n_leaf, h)
+    schur = _sym(h_hub - h_cross.T @ x_cross)
+    g_hub = rhs[:h] - h_cross.T @ y_leaf
+    if plan.hub_solve == "blocked":
+        x_hub = _blocked_cholesky_solve(schur, g_hub)
+    else:
+        x_hub = cho_solve(cho_factor(schur, lower=True), g_hub)
+    x_leaf = y_leaf - x_cross @ x_hub
+    return jnp.concatenate([x_hub, x_leaf])
 
 
 def _update_gradient(m, d, ctx, plan: BlockPlan):
@@ -162,17 +215,51 @@ def solve(m, d, plan: BlockPlan):
     return d.tree_replace({"qfrc_constraint": ctx.qfrc_constraint, "qacc": ctx.qacc, "_impl.efc_force": ctx.efc_force})
 
 
+def _mass_blocks(m, d, num_bodies: int) -> jax.Array:
+    """The 6 x 6 diagonal blocks [B, 6, 6] of the (block-diagonal) mass matrix."""
+    full = support.full_m(m, d)
+    return jnp.stack([full[6 * b : 6 * b + 6, 6 * b : 6 * b + 6] for b in range(num_bodies)])
+
+
+def _fwd_position(m, d):
+    """``mjx.fwd_position`` without ``factor_m``: the mass matrix is factorised block by block
+    where it is used (``_fwd_acceleration``), so ``qLD`` is not computed. Nothing reads it: the
+    Newton solver forms its own Hessian, and ``mjx.euler`` factorises its own matrix when it
+    needs one (implicit damping)."""
+    with jax.named_scope("fwd_position"):
+        d = smooth.kinematics(m, d)
+        d = smooth.com_pos(m, d)
+        d = smooth.camlight(m, d)
+        d = smooth.tendon(m, d)
+        d = smooth.crb(m, d)
+        d = smooth.tendon_armature(m, d)
+        d = collision_driver.collision(m, d)
+        d = constraint.make_constraint(m, d)
+        return smooth.transmission(m, d)
+
+
+def _fwd_acceleration(m, d, plan: BlockPlan):
+    """``mjx.fwd_acceleration`` with ``M^-1`` applied body block by body block."""
+    with jax.named_scope("fwd_acceleration"):
+        qfrc_applied = d.qfrc_applied + support.xfrc_accumulate(m, d)
+        qfrc_smooth = d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + qfrc_applied
+        nb = plan.hub // 6 + plan.num_leaves
+        qacc_smooth = _small_cholesky_solve(_mass_blocks(m, d, nb), qfrc_smooth.reshape(nb, 6, 1))
+        return d.replace(qfrc_smooth=qfrc_smooth, qacc_smooth=qacc_smooth.reshape(-1))
+
+
 def forward(m, d, plan: BlockPlan | None):
-    """``mjx.forward`` (JAX implementation); with a plan, the solve factorises by body blocks."""
+    """``mjx.forward`` (JAX implementation); with a plan, the mass matrix and the Newton Hessian
+    are factorised by body blocks."""
     if plan is None:
         return mjx.forward(m, d)
     with jax.named_scope("forward"):
-        d = mjx.fwd_position(m, d)
+        d = _fwd_position(m, d)
         d = sensor.sensor_pos(m, d)
         d = mjx.fwd_velocity(m, d)
         d = sensor.sensor_vel(m, d)
         d = mjx.fwd_actuation(m, d)
-        d = mjx.fwd_acceleration(m, d)
+        d = _fwd_acceleration(m, d, plan)
         if d._impl.efc_J.size == 0:
             return d.replace(qacc=d.qacc_smooth)
         with jax.named_scope("solve"):
