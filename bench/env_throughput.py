@@ -8,12 +8,13 @@ inside the compiled ``lax.scan``; compile time is reported separately from the s
 
 Variants: ``sphere`` (default env), ``cylinder`` (exact cylinder drone-drone proxy), ``none``
 (no drone-drone pairs, ground contacts only), ``nocontact`` (MJX with contacts disabled),
-``jax`` (pure-JAX integrator, no MJX), ``landmarks`` (the vision scene's physics: 4 landmarks
-resting on the ground, state observations, no camera), ``landmarks_nopair`` (the same without
-the drone-landmark pairs: what those candidate pairs cost), ``landmarks_blocks`` (the landmarks
-with the Newton Hessian factorised by body blocks, ``contact_solve="blocks"``; the hub's Cholesky
-by the solver library), ``landmarks_blocked`` (the same with the hub factorised 6 x 6 block by
-block, ``BlockPlan.hub_solve="blocked"``).
+``jax`` (pure-JAX integrator, no MJX), ``landmarks`` (the vision scene's physics with the env's
+defaults: 4 landmarks resting on the ground, state observations, no camera), ``landmarks_nopair``
+(the same without the drone-landmark pairs: what those candidate pairs cost), ``landmarks_mjx``
+(the landmarks with ``mjx.forward`` as is, ``contact_solve="mjx"``), ``landmarks_blocks`` (the
+mass matrix and Newton Hessian by body blocks, ``contact_solve="blocks"``, the default; the hub's
+Cholesky by the solver library), ``landmarks_blocked`` (the same with the hub factorised 6 x 6
+block by block, ``BlockPlan.hub_solve="blocked"``).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ VARIANTS = {
     "nocontact": dict(drone_collision="none", _contacts=False),
     "jax": dict(backend="jax"),
     "landmarks": dict(landmarks=True),
+    "landmarks_mjx": dict(landmarks=True, contact_solve="mjx"),
     "landmarks_nopair": dict(landmarks=True, _drone_landmark=False),
     "landmarks_blocks": dict(landmarks=True, contact_solve="blocks"),
     "landmarks_blocked": dict(landmarks=True, contact_solve="blocks", _hub_solve="blocked"),

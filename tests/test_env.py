@@ -277,12 +277,13 @@ def test_block_contact_solve_matches_mjx_forward():
 
 
 def test_block_plan_only_where_it_holds():
-    """No plan (mjx.forward is used) by default, without landmarks, or if two landmarks could
-    touch (their blocks would couple)."""
+    """No plan (mjx.forward is used) with contact_solve='mjx', without landmarks, or if two
+    landmarks could touch (their blocks would couple); a plan by default with landmarks."""
     from envs.maqc import contact_solver
 
     assert envs.make("flock", 4, "PID", obs="kin", contact_solve="blocks").block_plan is None
-    assert envs.make("flock", 4, "PID", obs="kin", landmarks=True).block_plan is None
+    assert envs.make("flock", 4, "PID", obs="kin", landmarks=True).block_plan is not None
+    assert envs.make("flock", 4, "PID", obs="kin", landmarks=True, contact_solve="mjx").block_plan is None
     env = envs.make("flock", 2, "PID", obs="kin", landmarks=True, contact_solve="blocks")
     assert contact_solver.plan_for(env.mj_model, 2) == env.block_plan != None  # noqa: E711
     env.mj_model.geom("cube_small").conaffinity = 6  # now the cube meets the other landmarks

@@ -103,9 +103,9 @@ class TrainConfig:
     """MJX contact solver (Newton) iterations of the env; see ``envs.MAQCConfig``."""
     ls_iterations: int = 4
     """MJX line-search iterations per Newton iteration."""
-    contact_solve: str = "mjx"
-    """'mjx' or 'blocks' (the env's Newton Hessian by body blocks: faster for small batches such
-    as the paper preset's 20 envs, slower for thousands); see ``envs.MAQCConfig``."""
+    contact_solve: str = "blocks"
+    """'blocks' (the env's mass matrix and Newton Hessian by body blocks: the faster one where
+    measured) or 'mjx' (``mjx.forward`` as is); see ``envs.MAQCConfig``."""
     ppo: PPOConfig = PPOConfig()
     repr: ReprConfig = ReprConfig()
     log: LogConfig = LogConfig()

@@ -10,12 +10,12 @@ blocks, and ``J^T D J`` couples two bodies only through a contact pair between t
 touch drones and the ground but never each other, so each landmark's block of ``H`` is coupled
 to the drones alone: eliminating the landmarks first (a block Cholesky: their 6 x 6 blocks, then
 the Schur complement on the drones' 6A x 6A block) solves the same system with a 24 x 24 dense
-factorisation instead of 48 x 48. Everything else is MJX's own code: warm start, iterations,
-tolerances, the line search and the constraint update. In exact arithmetic the result is MJX's;
-in float32 it differs by rounding (``tests/test_env.py`` compares them).
+factorisation instead of 48 x 48; the mass matrix itself is factorised by its 6 x 6 blocks.
+Everything else is MJX's own code: warm start, iterations, tolerances, the line search and the
+constraint update. In exact arithmetic the result is MJX's; in float32 it differs by rounding
+(``tests/test_env.py`` compares them).
 
-Measured on an H100 (docs/physics.md): 11 % faster physics at 20 envs, 12 % slower at 8192, where
-the leaf contractions below compile to slow reduce fusions; hence opt-in (``contact_solve``).
+The env's default (``contact_solve="blocks"``), as the faster one where measured (docs/physics.md).
 ``plan_for`` returns None (use ``mjx.forward``) for any model this does not fit.
 """
 

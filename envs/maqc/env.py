@@ -72,11 +72,12 @@ class MAQCConfig:
     of small batches on a GPU)."""
     ls_iterations: int = 4
     """MJX line-search iterations per Newton iteration."""
-    contact_solve: str = "mjx"
-    """'mjx': ``mjx.forward`` as is; 'blocks': MJX's Newton solve with its Hessian factorised by
-    body blocks (landmarks eliminated first, ``contact_solver.py``; the same solution). With
-    landmarks on an H100, 'blocks' made the physics 11 % faster at 20 envs and 12 % slower at
-    8192 (docs/benchmarks.md). Without landmarks both are ``mjx.forward``."""
+    contact_solve: str = "blocks"
+    """'blocks': MJX's forward pass with the mass matrix and the Newton Hessian factorised by body
+    blocks (landmarks eliminated first, ``contact_solver.py``; the same solution up to float32
+    rounding); 'mjx': ``mjx.forward`` as is. With landmarks, 'blocks' ran the physics 12.5 % faster
+    at 8192 envs on an H200 and 4 % faster on the CPU (docs/physics.md). Without landmarks both
+    are ``mjx.forward``."""
 
 
 def _check_choice(name: str, value, allowed) -> None:
