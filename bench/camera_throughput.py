@@ -24,6 +24,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import envs  # noqa: E402
+from envs.maqc import contact_solver  # noqa: E402
 from envs.maqc import camera, rotation as rot  # noqa: E402
 from envs.maqc.constants import LANDMARK_INIT_POS  # noqa: E402
 
@@ -97,7 +98,7 @@ def main(argv=None):
     ap.add_argument("--json", default=None, help="append results as JSON lines to this file")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="env option for the env bench, e.g. --set jacobian=sparse --set contact_solve=mjx")
-    ap.add_argument("--hub-solve", default=None, help="with --set contact_solve=blocks: library or blocked")
+    ap.add_argument("--hub-solve", default=None, choices=contact_solver.HUB_SOLVES, help="with --set contact_solve=blocks: library or blocked")
     args = ap.parse_args(argv)
     opts = {}
     for item in args.set:

@@ -41,7 +41,7 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 import envs  # noqa: E402
-from envs.maqc import camera, rotation as rot  # noqa: E402
+from envs.maqc import camera, contact_solver, rotation as rot  # noqa: E402
 from envs.maqc.constants import LANDMARK_INIT_POS  # noqa: E402
 from trvae_jax import config  # noqa: E402
 from trvae_jax.model import make_model  # noqa: E402
@@ -190,7 +190,7 @@ def main(argv=None):
     ap.add_argument("--no-scopes", action="store_true", help="leave MJX's stages unwrapped")
     ap.add_argument("--host", action="store_true", help="CPU backend: sum the thunks' host events")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="env option, e.g. contact_solve=blocks")
-    ap.add_argument("--hub-solve", default=None, help="with --set contact_solve=blocks: library or blocked")
+    ap.add_argument("--hub-solve", default=None, choices=contact_solver.HUB_SOLVES, help="with --set contact_solve=blocks: library or blocked")
     args = ap.parse_args(argv)
     if not args.no_scopes:
         instrument_mjx()

@@ -288,5 +288,7 @@ def test_block_plan_only_where_it_holds():
     assert contact_solver.plan_for(env.mj_model, 2) == env.block_plan != None  # noqa: E711
     env.mj_model.geom("cube_small").conaffinity = 6  # now the cube meets the other landmarks
     assert contact_solver.plan_for(env.mj_model, 2) is None
+    with pytest.raises(ValueError, match="hub_solve='lapack' is not valid.*'blocked'"):
+        contact_solver.BlockPlan(hub=12, num_leaves=4, hub_solve="lapack")
     with pytest.raises(ValueError, match="contact_solve='dense'.*'blocks'"):
         envs.make("flock", 2, "PID", contact_solve="dense")

@@ -33,13 +33,20 @@ from mujoco.mjx._src import collision_driver, constraint, math as mjx_math, sens
 from mujoco.mjx._src.types import ConeType, DisableBit, SolverType
 
 
+HUB_SOLVES = ("library", "blocked")  # the hub's Cholesky: cuSOLVER / LAPACK, or by 6 x 6 blocks
+
+
 @dataclasses.dataclass(frozen=True)
 class BlockPlan:
     """Static dof layout: a dense hub (the drones) and leaf bodies coupled to the hub only."""
 
     hub: int  # the first `hub` dofs form the dense block
     num_leaves: int  # 6-dof leaf bodies, one after the other from dof `hub` on
-    hub_solve: str = "library"  # the hub's Cholesky: "library" (cuSOLVER / LAPACK) or "blocked" (6 x 6 blocks)
+    hub_solve: str = "library"  # one of HUB_SOLVES
+
+    def __post_init__(self):
+        if self.hub_solve not in HUB_SOLVES:
+            raise ValueError(f"hub_solve={self.hub_solve!r} is not valid; allowed values: {HUB_SOLVES}")
 
 
 def plan_for(mj_model: mujoco.MjModel, hub_bodies: int) -> BlockPlan | None:
