@@ -257,7 +257,7 @@ def test_block_contact_solve_matches_mjx_forward():
     from envs.maqc import contact_solver
 
     env = envs.make("flock", 4, "PID", obs="kin", landmarks=True, contact_solve="blocks")
-    assert env.block_plan == contact_solver.BlockPlan(hub=24, num_leaves=4)
+    assert (env.block_plan.hub, env.block_plan.num_leaves, env.block_plan.hub_solve) == (24, 4, "library")
     s = jax.vmap(env.reset)(jax.random.split(KEY, 4))
     step = jax.jit(env.step_batch)
     ref = jax.jit(jax.vmap(lambda d: mjx.forward(env.mjx_model, d)))
@@ -274,6 +274,61 @@ def test_block_contact_solve_matches_mjx_forward():
                 x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
                 np.testing.assert_allclose(y, x, atol=2e-5 * np.abs(x).max(), err_msg=name)
     assert active > 0  # contacts were being solved
+
+
+def _touching_states(env, num_envs=8):
+    """Vision-scene states where every kind of contact pair touches: the landmarks sink 1.5 cm into
+    the ground, drone 0 sits in the sphere landmark, drone 1 on the cube, drone 2 lies tilted on
+    the ground and drone 3 overlaps it; each env jitters the poses and draws random velocities."""
+    from envs.maqc import rotation as rot
+
+    s = jax.vmap(env.reset)(jax.random.split(KEY, num_envs))
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(11), 3)
+    qpos = s.data.qpos.reshape(num_envs, -1, 7)  # 8 free bodies: pos, quat (w x y z)
+    qpos = qpos.at[:, 4:, 2].set(0.015)
+    lm = qpos[:, 4:, :3]
+    drone_pos = jnp.stack([lm[:, 0] + jnp.array([0.03, 0.0, 0.04]), lm[:, 1] + jnp.array([0.0, 0.02, 0.07]),
+                           jnp.broadcast_to(jnp.array([0.5, 0.5, 0.01]), (num_envs, 3)),
+                           jnp.broadcast_to(jnp.array([0.6, 0.5, 0.04]), (num_envs, 3))], axis=1)
+    drone_pos = drone_pos + jax.random.uniform(k1, drone_pos.shape, minval=-0.005, maxval=0.005)
+    xyzw = rot.quat_from_euler(0.3 * jax.random.normal(k2, (num_envs, 4, 3)))
+    qpos = qpos.at[:, :4, :3].set(drone_pos).at[:, :4, 3:].set(xyzw[..., jnp.array([3, 0, 1, 2])])
+    qvel = 0.5 * jax.random.normal(k3, s.data.qvel.shape)
+    return s.data.replace(qpos=qpos.reshape(num_envs, -1), qvel=qvel)
+
+
+def test_contact_constraint_equals_mjx_make_constraint():
+    """The block plan's contact rows (bodies known statically) equal MJX's make_constraint on
+    states where drone-ground, drone-drone, drone-landmark and landmark-ground contacts are all
+    active; and the block forward pass gives mjx.forward's accelerations there."""
+    from mujoco import mjx
+    from mujoco.mjx._src import collision_driver, constraint, smooth
+
+    from envs.maqc import contact_solver
+
+    env = envs.make("flock", 4, "PID", obs="kin", landmarks=True)
+    m, plan = env.mjx_model, env.block_plan
+    assert plan.contact_bodies is not None and len(plan.contact_bodies) == 41
+
+    def collided(d):
+        return collision_driver.collision(m, smooth.crb(m, smooth.com_pos(m, smooth.kinematics(m, d))))
+
+    data = _touching_states(env)
+    ref = jax.jit(jax.vmap(lambda d: constraint.make_constraint(m, collided(d))._impl))(data)
+    new = jax.jit(jax.vmap(lambda d: contact_solver.contact_constraint(m, collided(d), plan)._impl))(data)
+    touching = np.asarray(ref.efc_J).reshape(8, 41, 4, 48).any(axis=(2, 3)).any(0)  # [contacts]
+    pairs = {tuple(sorted("ground" if b == 0 else "drone" if b <= 4 else "landmark" for b in pair))
+             for pair, t in zip(plan.contact_bodies, touching) if t}
+    assert pairs == {("drone", "ground"), ("drone", "drone"), ("drone", "landmark"), ("ground", "landmark")}, pairs
+    for name in ("efc_J", "efc_D", "efc_aref", "efc_pos", "efc_margin", "efc_frictionloss"):
+        x, y = np.asarray(getattr(ref, name)), np.asarray(getattr(new, name))
+        np.testing.assert_allclose(y, x, rtol=1e-6, atol=1e-6 * max(np.abs(x).max(), 1e-30), err_msg=name)
+
+    a = jax.jit(jax.vmap(lambda d: mjx.forward(m, d)))(data)
+    b = jax.jit(jax.vmap(lambda d: contact_solver.forward(m, d, plan)))(data)
+    for name in ("qacc", "qfrc_constraint"):
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        np.testing.assert_allclose(y, x, atol=2e-5 * np.abs(x).max(), err_msg=name)
 
 
 def test_block_plan_only_where_it_holds():

@@ -43,6 +43,10 @@ class BlockPlan:
     hub: int  # the first `hub` dofs form the dense block
     num_leaves: int  # 6-dof leaf bodies, one after the other from dof `hub` on
     hub_solve: str = "library"  # one of HUB_SOLVES
+    # (body1, body2) of each contact MJX's collision emits, in its order (0 = the world), where the
+    # only constraint rows are condim-3 pyramidal contacts: then ``contact_constraint`` builds
+    # them; None: MJX's ``make_constraint``
+    contact_bodies: tuple[tuple[int, int], ...] | None = None
 
     def __post_init__(self):
         if self.hub_solve not in HUB_SOLVES:
@@ -72,7 +76,26 @@ def plan_for(mj_model: mujoco.MjModel, hub_bodies: int) -> BlockPlan | None:
     leaf = bodies > hub_bodies
     if np.any(leaf[:, 0] & leaf[:, 1] & (bodies[:, 0] != bodies[:, 1])):
         return None
-    return BlockPlan(hub=6 * hub_bodies, num_leaves=nb - hub_bodies)
+    return BlockPlan(hub=6 * hub_bodies, num_leaves=nb - hub_bodies, contact_bodies=_contact_bodies(m))
+
+
+def _contact_bodies(m: mujoco.MjModel) -> tuple[tuple[int, int], ...] | None:
+    """The bodies of every contact ``collision_driver.collision`` emits, in its order (its
+    function groups, each pair repeated once per contact point); None unless contacts are the
+    only constraints, all of condim 3, with no pair limits."""
+    off = mujoco.mjtDisableBit.mjDSBL_CONSTRAINT | mujoco.mjtDisableBit.mjDSBL_CONTACT
+    if m.npair or m.neq or m.ntendon or np.any(m.jnt_limited) or np.any(m.dof_frictionloss > 0) or m.opt.disableflags & off:
+        return None
+    if collision_driver._numeric(m, "max_geom_pairs") > -1 or collision_driver._numeric(m, "max_contact_points") > -1:
+        return None
+    bodies = []
+    for key, pairs in collision_driver._geom_groups(m).items():
+        if key.condim != 3:
+            return None
+        ncon = collision_driver._COLLISION_FUNC[key.types].ncon
+        for g1, g2, _ in pairs:
+            bodies += [(int(m.geom_bodyid[g1]), int(m.geom_bodyid[g2]))] * ncon
+    return tuple(bodies) or None
 
 
 def _sym(a):
@@ -178,16 +201,31 @@ def hessian_solve(mass: jax.Array, jac: jax.Array, weight: jax.Array, rhs: jax.A
     return jnp.concatenate([x_hub, x_leaf])
 
 
-def _update_gradient(m, d, ctx, plan: BlockPlan):
-    """MJX's Newton ``_update_gradient`` (pyramidal cones) with ``hessian_solve``."""
+def _gradient(d, ctx):
+    """The Newton cost's gradient (cheap: three vectors), as MJX's ``_update_gradient`` forms it."""
+    return ctx.replace(grad=ctx.Ma - d.qfrc_smooth - ctx.qfrc_constraint)
+
+
+def _newton_direction(m, d, ctx, plan: BlockPlan):
+    """``Mgrad = H^-1 grad`` and the search direction ``-Mgrad``, MJX's Newton step (pyramidal
+    cones) with ``hessian_solve``."""
     with jax.named_scope("_update_gradient"):
-        grad = ctx.Ma - d.qfrc_smooth - ctx.qfrc_constraint
-        mgrad = hessian_solve(support.full_m(m, d), d._impl.efc_J, d._impl.efc_D * ctx.active, grad, plan)
-        return ctx.replace(grad=grad, Mgrad=mgrad)
+        mgrad = hessian_solve(support.full_m(m, d), d._impl.efc_J, d._impl.efc_D * ctx.active, ctx.grad, plan)
+        return ctx.replace(Mgrad=mgrad, search=-mgrad)
 
 
 def solve(m, d, plan: BlockPlan):
-    """MJX's ``solver.solve`` for Newton / pyramidal cones, with the block Hessian solve."""
+    """MJX's ``solver.solve`` for Newton / pyramidal cones, with the block Hessian solve.
+
+    The same iterates as MJX's, in two places computed more cheaply:
+
+    * MJX factorises the Hessian at the end of every iteration for the next search direction,
+      so the last factorisation is thrown away when the loop stops; here each iteration
+      factorises at its start, once per iteration taken (at 8192 envs all envs stop after one
+      iteration, which halves the factorisations: ``docs/physics.md``).
+    * MJX builds the warm-start and the cold-start contexts to compare their costs, then builds
+      the chosen one a third time; here the chosen one is selected.
+    """
     if m.opt.solver != SolverType.NEWTON or m.opt.cone != ConeType.PYRAMIDAL:
         raise ValueError("the block Hessian solve is for the Newton solver with pyramidal cones")
     ctx_cls = mjx_solver.Context
@@ -201,20 +239,20 @@ def solve(m, d, plan: BlockPlan):
         return ~done
 
     def body(ctx):
+        ctx = _newton_direction(m, d, ctx, plan)
         ctx = mjx_solver._linesearch(m, d, ctx)
         ctx = mjx_solver._update_constraint(m, d, ctx)
-        ctx = _update_gradient(m, d, ctx, plan)
-        return ctx.replace(search=-ctx.Mgrad, solver_niter=ctx.solver_niter + 1)
+        return _gradient(d, ctx).replace(solver_niter=ctx.solver_niter + 1)
 
-    qacc = d.qacc_smooth
-    if not m.opt.disableflags & DisableBit.WARMSTART:
+    if m.opt.disableflags & DisableBit.WARMSTART:
+        ctx = ctx_cls.create(m, d.replace(qacc=d.qacc_smooth), grad=False)
+    else:
         warm = ctx_cls.create(m, d.replace(qacc=d.qacc_warmstart), grad=False)
         smth = ctx_cls.create(m, d.replace(qacc=d.qacc_smooth), grad=False)
-        qacc = jnp.where(warm.cost < smth.cost, d.qacc_warmstart, d.qacc_smooth)
-    d = d.replace(qacc=qacc)
-    ctx = ctx_cls.create(m, d, grad=False)
-    ctx = _update_gradient(m, d, ctx, plan)
-    ctx = ctx.replace(search=-ctx.Mgrad)  # as Context.create(grad=True)
+        use_warm = warm.cost < smth.cost
+        ctx = jax.tree.map(lambda w, s: jnp.where(use_warm, w, s), warm, smth)
+    d = d.replace(qacc=ctx.qacc)
+    ctx = _gradient(d, ctx)
     if m.opt.iterations == 1:
         ctx = body(ctx)
     else:
@@ -228,11 +266,72 @@ def _mass_blocks(m, d, num_bodies: int) -> jax.Array:
     return jnp.stack([full[6 * b : 6 * b + 6, 6 * b : 6 * b + 6] for b in range(num_bodies)])
 
 
-def _fwd_position(m, d):
+def _point_jacobian(m, d, point, bodies: np.ndarray) -> jax.Array:
+    """``support.jac``'s translational Jacobian of ``point`` [C, 3] on body ``bodies`` [C] (static),
+    over that body's own 6 dofs only [C, 6, 3] (every body is a free joint on the world, so no
+    other dof moves it; the world, body 0, gives zeros)."""
+    cdof = d.cdof.reshape(-1, 6, 6)[np.maximum(bodies - 1, 0)]  # [C, 6 dofs, 6]
+    offset = point - d.subtree_com[np.asarray(m.body_rootid)[bodies]]
+    jacp = cdof[..., 3:] + jnp.cross(cdof[..., :3], offset[:, None, :])
+    return jnp.where((bodies > 0)[:, None, None], jacp, 0.0)
+
+
+def contact_constraint(m, d, plan: BlockPlan):
+    """MJX's ``make_constraint`` for a scene whose only constraints are condim-3 pyramidal
+    contacts between free bodies (``plan.contact_bodies``), with the bodies known statically.
+
+    MJX finds each contact's bodies at run time and builds two point Jacobians over all nv dofs
+    (48 in the vision scene) per contact; here they are built over the two bodies' 12 dofs and
+    placed in the dense ``efc_J`` by static masks. The rows, their order and every formula are
+    MJX's (``constraint._efc_contact_pyramidal``, ``make_constraint``); ``tests/test_env.py``
+    compares the outputs.
+    """
+    con = d._impl.contact
+    b1, b2 = (np.array([pair[k] for pair in plan.contact_bodies]) for k in (0, 1))
+    n_con, n_body = len(b1), m.nbody - 1
+    pos = con.dist - con.includemargin
+    active = pos < 0
+    mu = con.friction[:, :2]
+    fri = jnp.stack([mu[:, 0], -mu[:, 0], mu[:, 1], -mu[:, 1]], axis=1)  # [C, 4] pyramid edges
+
+    def edges(jacp):  # frame @ jacp^T [C, 3, 6], then the 4 edge rows [C, 4, 6]
+        diff = [sum(con.frame[:, i, k, None] * jacp[..., k] for k in range(3)) for i in range(3)]
+        rows = jnp.stack([diff[0] + diff[1] * fri[:, 0:1], diff[0] + diff[1] * fri[:, 1:2],
+                          diff[0] + diff[2] * fri[:, 2:3], diff[0] + diff[2] * fri[:, 3:4]], axis=1)
+        return rows * active[:, None, None]
+
+    j1 = edges(-_point_jacobian(m, d, con.pos, b1))  # MJX: frame @ (jac2 - jac1)
+    j2 = edges(_point_jacobian(m, d, con.pos, b2))
+    on1 = (b1[:, None] == np.arange(1, n_body + 1))[:, None, :, None]  # [C, 1, bodies, 1]
+    on2 = (b2[:, None] == np.arange(1, n_body + 1))[:, None, :, None]
+    jac = jnp.where(on1, j1[:, :, None, :], 0.0) + jnp.where(on2, j2[:, :, None, :], 0.0)
+    qvel = d.qvel.reshape(n_body, 6)
+    jv = jnp.sum(j1 * qvel[np.maximum(b1 - 1, 0)][:, None], -1) + jnp.sum(j2 * qvel[np.maximum(b2 - 1, 0)][:, None], -1)
+
+    invweight = m.body_invweight0[b1, 0] + m.body_invweight0[b2, 0]
+    invweight = invweight + fri[:, 0] * fri[:, 0] * invweight
+    invweight = invweight * 2 * fri[:, 0] * fri[:, 0] / m.opt.impratio
+    rows = lambda x: jnp.repeat(x, 4, axis=0)  # noqa: E731  one value per contact -> per row
+    pos_aref, pos_imp, margin = rows(pos * active), rows(pos), rows(con.includemargin)
+    k, b, imp = jax.vmap(lambda sr, si, p: constraint._kbi(m, sr, si, p))(rows(con.solref), rows(con.solimp), pos_imp)
+    r = jnp.maximum(rows(invweight) * (1 - imp) / imp, mujoco.mjMINVAL)
+    aref = -b * jv.reshape(-1) - k * imp * pos_aref
+    return d.tree_replace({
+        "_impl.efc_J": jac.reshape(4 * n_con, 6 * n_body),
+        "_impl.efc_D": 1 / r,
+        "_impl.efc_aref": aref,
+        "_impl.efc_pos": pos_aref + margin,
+        "_impl.efc_margin": margin,
+        "_impl.efc_frictionloss": jnp.zeros_like(margin),
+    })
+
+
+def _fwd_position(m, d, plan: BlockPlan):
     """``mjx.fwd_position`` without ``factor_m``: the mass matrix is factorised block by block
     where it is used (``_fwd_acceleration``), so ``qLD`` is not computed. Nothing reads it: the
     Newton solver forms its own Hessian, and ``mjx.euler`` factorises its own matrix when it
-    needs one (implicit damping)."""
+    needs one (implicit damping). The contact rows come from ``contact_constraint`` where the
+    plan lists the contacts' bodies."""
     with jax.named_scope("fwd_position"):
         d = smooth.kinematics(m, d)
         d = smooth.com_pos(m, d)
@@ -241,7 +340,11 @@ def _fwd_position(m, d):
         d = smooth.crb(m, d)
         d = smooth.tendon_armature(m, d)
         d = collision_driver.collision(m, d)
-        d = constraint.make_constraint(m, d)
+        if plan.contact_bodies is None:
+            d = constraint.make_constraint(m, d)
+        else:
+            with jax.named_scope("make_constraint"):
+                d = contact_constraint(m, d, plan)
         return smooth.transmission(m, d)
 
 
@@ -261,7 +364,7 @@ def forward(m, d, plan: BlockPlan | None):
     if plan is None:
         return mjx.forward(m, d)
     with jax.named_scope("forward"):
-        d = _fwd_position(m, d)
+        d = _fwd_position(m, d, plan)
         d = sensor.sensor_pos(m, d)
         d = mjx.fwd_velocity(m, d)
         d = sensor.sensor_vel(m, d)
