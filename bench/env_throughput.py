@@ -14,7 +14,8 @@ defaults: 4 landmarks resting on the ground, state observations, no camera), ``l
 (the landmarks with ``mjx.forward`` as is, ``contact_solve="mjx"``), ``landmarks_blocks`` (the
 mass matrix and Newton Hessian by body blocks, ``contact_solve="blocks"``, the default; the hub's
 Cholesky by the solver library), ``landmarks_blocked`` (the same with the hub factorised 6 x 6
-block by block, ``BlockPlan.hub_solve="blocked"``).
+block by block, ``BlockPlan.hub_solve="blocked"``), ``landmarks_mjxrows`` (the block solve with
+MJX's own ``make_constraint`` instead of the contact rows built from static bodies).
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ VARIANTS = {
     "landmarks_nopair": dict(landmarks=True, _drone_landmark=False),
     "landmarks_blocks": dict(landmarks=True, contact_solve="blocks"),
     "landmarks_blocked": dict(landmarks=True, contact_solve="blocks", _hub_solve="blocked"),
+    "landmarks_mjxrows": dict(landmarks=True, contact_solve="blocks", _mjx_rows=True),
 }
 
 
@@ -68,6 +70,7 @@ def make_env(task, n, action, variant, jacobian):
     contacts = opts.pop("_contacts", True)
     drone_landmark = opts.pop("_drone_landmark", True)
     hub_solve = opts.pop("_hub_solve", None)
+    mjx_rows = opts.pop("_mjx_rows", False)
     if opts.get("backend") != "jax":
         opts["jacobian"] = jacobian
     env = envs.make(task, n, action, **opts)
@@ -84,6 +87,8 @@ def make_env(task, n, action, variant, jacobian):
         _reput(env)
     if hub_solve:
         env.block_plan = dataclasses.replace(env.block_plan, hub_solve=hub_solve)
+    if mjx_rows:
+        env.block_plan = dataclasses.replace(env.block_plan, contact_bodies=None)
     return env
 
 

@@ -249,6 +249,15 @@ def test_block_hessian_solve_equals_a_dense_solve(hub_solve):
     np.testing.assert_allclose(np.asarray(got), want, rtol=2e-3, atol=2e-4 * np.abs(want).max())
 
 
+def _highest(fn):
+    """``fn`` traced at full float32 matmul precision, as ``env.step`` runs: on a GPU the default
+    (TF32) would make MJX's own matrix products the less accurate side of a comparison."""
+    def wrapped(*args):
+        with jax.default_matmul_precision("highest"):
+            return fn(*args)
+    return wrapped
+
+
 def test_block_contact_solve_matches_mjx_forward():
     """The env's forward pass with the block solve gives mjx.forward's accelerations and
     constraint forces on states of a vision-scene rollout (drones crash, landmarks rest)."""
@@ -260,8 +269,8 @@ def test_block_contact_solve_matches_mjx_forward():
     assert (env.block_plan.hub, env.block_plan.num_leaves, env.block_plan.hub_solve) == (24, 4, "library")
     s = jax.vmap(env.reset)(jax.random.split(KEY, 4))
     step = jax.jit(env.step_batch)
-    ref = jax.jit(jax.vmap(lambda d: mjx.forward(env.mjx_model, d)))
-    new = jax.jit(jax.vmap(lambda d: contact_solver.forward(env.mjx_model, d, env.block_plan)))
+    ref = jax.jit(jax.vmap(_highest(lambda d: mjx.forward(env.mjx_model, d))))
+    new = jax.jit(jax.vmap(_highest(lambda d: contact_solver.forward(env.mjx_model, d, env.block_plan))))
     key = jax.random.PRNGKey(5)
     active = 0
     for t in range(40):
@@ -314,8 +323,8 @@ def test_contact_constraint_equals_mjx_make_constraint():
         return collision_driver.collision(m, smooth.crb(m, smooth.com_pos(m, smooth.kinematics(m, d))))
 
     data = _touching_states(env)
-    ref = jax.jit(jax.vmap(lambda d: constraint.make_constraint(m, collided(d))._impl))(data)
-    new = jax.jit(jax.vmap(lambda d: contact_solver.contact_constraint(m, collided(d), plan)._impl))(data)
+    ref = jax.jit(jax.vmap(_highest(lambda d: constraint.make_constraint(m, collided(d))._impl)))(data)
+    new = jax.jit(jax.vmap(_highest(lambda d: contact_solver.contact_constraint(m, collided(d), plan)._impl)))(data)
     touching = np.asarray(ref.efc_J).reshape(8, 41, 4, 48).any(axis=(2, 3)).any(0)  # [contacts]
     pairs = {tuple(sorted("ground" if b == 0 else "drone" if b <= 4 else "landmark" for b in pair))
              for pair, t in zip(plan.contact_bodies, touching) if t}
@@ -324,8 +333,8 @@ def test_contact_constraint_equals_mjx_make_constraint():
         x, y = np.asarray(getattr(ref, name)), np.asarray(getattr(new, name))
         np.testing.assert_allclose(y, x, rtol=1e-6, atol=1e-6 * max(np.abs(x).max(), 1e-30), err_msg=name)
 
-    a = jax.jit(jax.vmap(lambda d: mjx.forward(m, d)))(data)
-    b = jax.jit(jax.vmap(lambda d: contact_solver.forward(m, d, plan)))(data)
+    a = jax.jit(jax.vmap(_highest(lambda d: mjx.forward(m, d))))(data)
+    b = jax.jit(jax.vmap(_highest(lambda d: contact_solver.forward(m, d, plan))))(data)
     for name in ("qacc", "qfrc_constraint"):
         x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
         np.testing.assert_allclose(y, x, atol=2e-5 * np.abs(x).max(), err_msg=name)
