@@ -1,4 +1,4 @@
-"""MJX's forward pass with the Newton solver's Hessian factorised body block by body block.
+"""MJX's forward pass for a scene of free bodies, solved body block by body block.
 
 MJX's Newton solver (``mujoco/mjx/_src/solver.py``) factors the whole nv x nv Hessian
 ``H = M + J^T D J`` with one dense Cholesky per iteration. In the vision scene nv = 48 (4 drones
@@ -11,8 +11,10 @@ touch drones and the ground but never each other, so each landmark's block of ``
 to the drones alone: eliminating the landmarks first (a block Cholesky: their 6 x 6 blocks, then
 the Schur complement on the drones' 6A x 6A block) solves the same system with a 24 x 24 dense
 factorisation instead of 48 x 48; the mass matrix itself is factorised by its 6 x 6 blocks.
-Everything else is MJX's own code: warm start, iterations, tolerances, the line search and the
-constraint update. In exact arithmetic the result is MJX's; in float32 it differs by rounding
+The same structure gives the contact rows cheaply (``contact_constraint``: each contact's two
+bodies are known statically), and the Newton loop factorises once per iteration it takes
+(``solve``). Iterations, tolerances, the line search and the constraint update are MJX's own
+code. In exact arithmetic the result is MJX's; in float32 it differs by rounding
 (``tests/test_env.py`` compares them).
 
 The env's default (``contact_solve="blocks"``), as the faster one where measured (docs/physics.md).

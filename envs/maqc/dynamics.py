@@ -237,7 +237,7 @@ def pyb_step_mjx(
     integrate the drones too would cost float32 accuracy (its subtree-COM arithmetic couples
     force into torque at 1 ulp of the position, about 1e-5 rad/s per step for J = 1.4e-5).
     ``s`` must mirror ``data``; drones are bodies 1..A, their dofs come first. ``plan`` (a
-    ``contact_solver.BlockPlan``) factorises the Newton Hessian by body blocks; None is
+    ``contact_solver.BlockPlan``) solves the contacts by body blocks (contact_solver.py); None is
     ``mjx.forward`` itself.
     """
     a = s.pos.shape[0]
