@@ -1,5 +1,7 @@
 """MAQC env: API, bad input, jit/vmap over every task x layer x size, contacts, closed forms."""
 
+import collections
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -350,6 +352,13 @@ def test_block_plan_only_where_it_holds():
     assert envs.make("flock", 4, "PID", obs="kin", landmarks=True, contact_solve="mjx").block_plan is None
     env = envs.make("flock", 2, "PID", obs="kin", landmarks=True, contact_solve="blocks")
     assert contact_solver.plan_for(env.mj_model, 2) == env.block_plan != None  # noqa: E711
+    # one contact per candidate pair; 3 points per drone cylinder on the floor, 4 for the cube (body 4)
+    points = collections.Counter(env.block_plan.contact_bodies)
+    assert points == {**{pair: 1 for pair in points}, (0, 1): 3, (0, 2): 3, (0, 4): 4} and len(points) == 15
+    env.mj_model.geom_condim[0] = 4  # floor contacts with torsional friction: MJX builds the rows
+    plan = contact_solver.plan_for(env.mj_model, 2)
+    assert plan is not None and plan.contact_bodies is None
+    env.mj_model.geom_condim[0] = 3
     env.mj_model.geom("cube_small").conaffinity = 6  # now the cube meets the other landmarks
     assert contact_solver.plan_for(env.mj_model, 2) is None
     with pytest.raises(ValueError, match="hub_solve='lapack' is not valid.*'blocked'"):

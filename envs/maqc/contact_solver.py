@@ -59,7 +59,8 @@ def plan_for(mj_model: mujoco.MjModel, hub_bodies: int) -> BlockPlan | None:
     """The block layout of ``mj_model``: bodies 1..hub_bodies are the hub, later bodies leaves.
 
     None unless every body is a free joint on the world (so M is block diagonal), the solver is
-    Newton with pyramidal cones, and no candidate contact pair joins two leaf bodies.
+    Newton with pyramidal cones, and no candidate contact pair joins two leaf bodies. The plan
+    also lists the contacts' bodies where ``contact_constraint`` can build the rows.
     """
     m = mj_model
     nb = m.nbody - 1
@@ -84,7 +85,7 @@ def plan_for(mj_model: mujoco.MjModel, hub_bodies: int) -> BlockPlan | None:
 def _contact_bodies(m: mujoco.MjModel) -> tuple[tuple[int, int], ...] | None:
     """The bodies of every contact ``collision_driver.collision`` emits, in its order (its
     function groups, each pair repeated once per contact point); None unless contacts are the
-    only constraints, all of condim 3, with no pair limits."""
+    only constraints, all of condim 3, with no cap on geom pairs or contact points."""
     off = mujoco.mjtDisableBit.mjDSBL_CONSTRAINT | mujoco.mjtDisableBit.mjDSBL_CONTACT
     if m.npair or m.neq or m.ntendon or np.any(m.jnt_limited) or np.any(m.dof_frictionloss > 0) or m.opt.disableflags & off:
         return None
@@ -284,7 +285,8 @@ def contact_constraint(m, d, plan: BlockPlan):
 
     MJX finds each contact's bodies at run time and builds two point Jacobians over all nv dofs
     (48 in the vision scene) per contact; here they are built over the two bodies' 12 dofs and
-    placed in the dense ``efc_J`` by static masks. The rows, their order and every formula are
+    placed in the dense ``efc_J`` by static masks (on a GPU this made the physics 25 % faster,
+    on the 2-core CPU 8 % slower: ``docs/physics.md``). The rows, their order and every formula are
     MJX's (``constraint._efc_contact_pyramidal``, ``make_constraint``); ``tests/test_env.py``
     compares the outputs.
     """
