@@ -32,7 +32,7 @@ def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
     ap.add_argument("--solver-iterations", type=int, default=None, help="MJX contact solver iterations (default 2)")
     ap.add_argument("--ls-iterations", type=int, default=None, help="MJX line-search iterations (default 4)")
     ap.add_argument("--contact-solve", choices=CONTACT_SOLVES, default=None,
-                    help="MJX mass matrix and Newton Hessian: blocks (default, by body blocks) or mjx (mjx.forward as is)")
+                    help="MJX contact solve: blocks (default, by body blocks) or mjx (mjx.forward as is)")
     ap.add_argument("--iters-per-chunk", type=int, default=None, help="iterations per compiled chunk / console line")
     ap.add_argument("--eval-every", type=int, default=None, help="deterministic evaluation every k iterations (0: never)")
     ap.add_argument("--tensorboard", action="store_true", help="also write TensorBoard events to <run-dir>/tb")

@@ -104,8 +104,8 @@ class TrainConfig:
     ls_iterations: int = 4
     """MJX line-search iterations per Newton iteration."""
     contact_solve: str = "blocks"
-    """'blocks' (the env's mass matrix and Newton Hessian by body blocks: the faster one where
-    measured) or 'mjx' (``mjx.forward`` as is); see ``envs.MAQCConfig``."""
+    """'blocks' (the env's contact solve by body blocks: the faster one where measured) or 'mjx'
+    (``mjx.forward`` as is); see ``envs.MAQCConfig``."""
     ppo: PPOConfig = PPOConfig()
     repr: ReprConfig = ReprConfig()
     log: LogConfig = LogConfig()

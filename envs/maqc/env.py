@@ -73,11 +73,11 @@ class MAQCConfig:
     ls_iterations: int = 4
     """MJX line-search iterations per Newton iteration."""
     contact_solve: str = "blocks"
-    """'blocks': MJX's forward pass with the mass matrix and the Newton Hessian factorised by body
-    blocks (landmarks eliminated first, ``contact_solver.py``; the same solution up to float32
-    rounding); 'mjx': ``mjx.forward`` as is. With landmarks, 'blocks' ran the physics 12.5 % faster
-    at 8192 envs on an H200 and 4 % faster on the CPU (docs/physics.md). Without landmarks both
-    are ``mjx.forward``."""
+    """'blocks': MJX's forward pass solved by body blocks (mass matrix and Newton Hessian with the
+    landmarks eliminated first, contact rows from statically known bodies: ``contact_solver.py``;
+    the same solution up to float32 rounding); 'mjx': ``mjx.forward`` as is. With landmarks on an
+    H100, 'blocks' ran the physics 1.6x as fast at 8192 envs and 1.35x at 20; 1.18x on the CPU
+    (docs/physics.md). Without landmarks both are ``mjx.forward``."""
 
 
 def _check_choice(name: str, value, allowed) -> None:
