@@ -48,6 +48,8 @@ def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
     ap.add_argument("--iters-per-chunk", type=int, default=None, help="iterations per compiled chunk / console line")
     ap.add_argument("--eval-every", type=int, default=None, help="deterministic evaluation every k iterations (0: never)")
     ap.add_argument("--tensorboard", action="store_true", help="also write TensorBoard events to <run-dir>/tb")
+    ap.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                    help="log.time_limit_s: stop cleanly with a checkpoint before this many seconds; --resume continues")
     ap.add_argument("--run-dir", default=None, help="default: runs/<task>-<agents>a-<variant>-<time>")
     ap.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --run-dir")
     ap.add_argument("--overwrite", action="store_true", help="replace the run already in --run-dir (default: refuse)")
@@ -65,7 +67,8 @@ def main(argv=None) -> int:
         ap.error("--resume continues the run in --run-dir and --overwrite replaces it: choose one")
     ppo = {k: v for k, v in dict(num_envs=args.num_envs, num_steps=args.num_steps, ppo_epoch=args.ppo_epoch,
                                   num_mini_batch=args.num_mini_batch).items() if v is not None}
-    log = {k: v for k, v in dict(iters_per_chunk=args.iters_per_chunk, eval_every=args.eval_every).items() if v is not None}
+    log = {k: v for k, v in dict(iters_per_chunk=args.iters_per_chunk, eval_every=args.eval_every,
+                                  time_limit_s=args.time_limit).items() if v is not None}
     if args.tensorboard:
         log["tensorboard"] = True
     rep = {k: v for k, v in dict(beta1=args.beta1, beta2=args.beta2).items() if v is not None}

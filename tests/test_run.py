@@ -48,3 +48,20 @@ def test_run_dir_is_never_silently_replaced_and_resume_keeps_one_history(tmp_pat
     assert [r["iteration"] for r in _rows(d)] == [1, 2, 3, 4]
     with pytest.raises(config.ConfigError, match="is a file"):
         run(_cfg(), os.path.join(d, "config.json"), quiet=True)
+
+
+def test_time_limit_stops_with_a_checkpoint_and_resume_finishes_the_same_run(tmp_path):
+    """A run cut by log.time_limit_s (here: after its first chunk) checkpoints, and --resume
+    continues it to the metrics of the uninterrupted run; only the newest checkpoints stay."""
+    whole, cut = str(tmp_path / "whole"), str(tmp_path / "cut")
+    log = {"iters_per_chunk": 2, "eval_every": 0, "eval_episodes": 1, "checkpoint_every": 1, "keep_checkpoints": 2}
+    run(_cfg(total_steps=96, log=log), whole, quiet=True)
+    s = run(_cfg(total_steps=96, log={**log, "checkpoint_every": 0, "time_limit_s": 1e-3}), cut, quiet=True)
+    assert s["stopped"] and s["iterations"] == 2
+    assert sorted(os.listdir(os.path.join(cut, "checkpoints"))) == ["2", "2.json"]
+    assert run(_cfg(total_steps=96, log=log), cut, resume=True, quiet=True)["iterations"] == 6
+    a, b = _rows(whole), _rows(cut)
+    assert [r["iteration"] for r in b] == [1, 2, 3, 4, 5, 6]
+    for ra, rb in zip(a, b):
+        assert rb["train/value_loss"] == pytest.approx(ra["train/value_loss"], rel=1e-6)
+    assert sorted(os.listdir(os.path.join(whole, "checkpoints"))) == ["4", "4.json", "6", "6.json"]

@@ -46,13 +46,15 @@ def latest(run_dir: str) -> str | None:
     root = os.path.join(run_dir, "checkpoints")
     if not os.path.isdir(root):
         return None
-    its = sorted(int(m.group(1)) for f in os.listdir(root) if (m := re.fullmatch(r"(\d+)\.json", f))
-                 and os.path.isdir(os.path.join(root, m.group(1))))
+    its = _complete(root)
     return os.path.join(root, str(its[-1])) if its else None
 
 
-def save(run_dir: str, runner, cfg: config_lib.TrainConfig, extra: dict | None = None) -> str:
-    """Write the RunnerState (leading seed axis) as checkpoints/<iteration>; returns the path."""
+def save(run_dir: str, runner, cfg: config_lib.TrainConfig, extra: dict | None = None, keep: int = 0) -> str:
+    """Write the RunnerState (leading seed axis) as checkpoints/<iteration>; returns the path.
+
+    ``keep > 0`` then deletes all but the newest ``keep`` complete checkpoints (the new one is
+    complete, metadata included, before anything older goes)."""
     it = int(np.asarray(runner.iteration).reshape(-1)[0])
     root = os.path.abspath(os.path.join(run_dir, "checkpoints"))
     os.makedirs(root, exist_ok=True)
@@ -70,7 +72,21 @@ def save(run_dir: str, runner, cfg: config_lib.TrainConfig, extra: dict | None =
             "num_leaves": len(jax.tree.leaves(runner)), "config": config_lib.to_dict(cfg), **(extra or {})}
     with open(path + ".json", "w") as f:
         json.dump(meta, f, indent=1)
+    if keep > 0:
+        _prune(root, keep)
     return path
+
+
+def _complete(root: str) -> list[int]:
+    """Iterations of the complete checkpoints under ``root`` (directory and metadata), oldest first."""
+    return sorted(int(m.group(1)) for f in os.listdir(root) if (m := re.fullmatch(r"(\d+)\.json", f))
+                  and os.path.isdir(os.path.join(root, m.group(1))))
+
+
+def _prune(root: str, keep: int) -> None:
+    for it in _complete(root)[:-keep]:
+        os.remove(os.path.join(root, f"{it}.json"))  # metadata first: a half-deleted one is never "latest"
+        shutil.rmtree(os.path.join(root, str(it)))
 
 
 def _to_flat(tree) -> dict:

@@ -87,6 +87,13 @@ class LogConfig:
     eval_episodes: int = 10
     checkpoint_every: int = 10
     """Save a resume checkpoint every k chunks (and always at the end); 0 = only at the end."""
+    keep_checkpoints: int = 2
+    """Resume checkpoints kept in ``run_dir/checkpoints`` (the newest ones; older are deleted after a
+    newer one is complete, as orbax's ``max_to_keep``); 0 = keep all."""
+    time_limit_s: float = 0.0
+    """Stop cleanly before this many seconds of this process (compile included): the last chunk
+    that fits is followed by a checkpoint, and ``--resume`` continues the run. 0 = no limit. For
+    machines lent by the call (a 10-minute GPU session), so that no work past a checkpoint is lost."""
     tensorboard: bool = False
     """Also write TensorBoard event files (``run_dir/tb``, through tensorboardX) with every metric."""
 
@@ -346,10 +353,11 @@ def validate(cfg: TrainConfig) -> None:
         _positive_int(f"ppo.{name}", getattr(cfg.ppo, name))
     for name in ("iters_per_chunk", "eval_episodes"):
         _positive_int(f"log.{name}", getattr(cfg.log, name))
-    for name in ("eval_every", "checkpoint_every"):
+    for name in ("eval_every", "checkpoint_every", "keep_checkpoints"):
         v = getattr(cfg.log, name)
         if isinstance(v, bool) or not isinstance(v, int) or v < 0:
             raise ConfigError(f"log.{name} must be an integer >= 0 (0 = never / only at the end), got {v!r}")
+    _in_range("log.time_limit_s", cfg.log.time_limit_s, 0.0, math.inf)
     _in_range("ppo.gamma", cfg.ppo.gamma, 0.0, 1.0)
     _in_range("ppo.gae_lambda", cfg.ppo.gae_lambda, 0.0, 1.0)
     _in_range("ppo.value_norm_beta", cfg.ppo.value_norm_beta, 0.0, 1.0)

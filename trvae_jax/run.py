@@ -101,6 +101,7 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
     newest checkpoint) or ``overwrite`` (delete it first) says what to do with it.
     """
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+    t_enter = time.perf_counter()  # log.time_limit_s counts from here
     config_lib.validate(cfg)
     run_dir = run_dir or default_run_dir(cfg)
     if os.path.exists(run_dir) and not os.path.isdir(run_dir):
@@ -165,6 +166,8 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
     it = start_it
     chunk_i = 0
     last_return = float("nan")  # the newest finite training episode return
+    eval_s, save_s = 0.0, None  # the latest eval's and checkpoint's seconds (for log.time_limit_s)
+    stopped = False
     while it < planned:
         tc = time.perf_counter()
         runner, metrics = compiled(runner)
@@ -211,13 +214,26 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
             board.scalars(row)
             say(f"  eval: deterministic return {_fmt(float(ret.mean()))} over {trainer.eval_episodes} distinct episode(s) "
                 f"x {cfg.num_seeds} seed(s)")
-        if done or (cfg.log.checkpoint_every and chunk_i % cfg.log.checkpoint_every == 0):
-            ckpt.save(run_dir, runner, cfg, extra={"wall_s": wall_offset + time.perf_counter() - wall0})
+            eval_s = row["eval/seconds"]
+        # Would one more chunk (its eval and a checkpoint after it) overrun log.time_limit_s?
+        out_of_time = bool(cfg.log.time_limit_s) and not done and (
+            time.perf_counter() - t_enter + max(chunk_times[1:] or chunk_times) + eval_s
+            + 2 * (save_s if save_s is not None else 30.0) > cfg.log.time_limit_s)
+        if done or out_of_time or (cfg.log.checkpoint_every and chunk_i % cfg.log.checkpoint_every == 0):
+            ts = time.perf_counter()
+            ckpt.save(run_dir, runner, cfg, extra={"wall_s": wall_offset + time.perf_counter() - wall0},
+                      keep=cfg.log.keep_checkpoints)
             ckpt.export_policy(run_dir, runner.train.params, cfg, trainer.env.action_size)
+            save_s = time.perf_counter() - ts
+        if out_of_time:
+            stopped = True
+            say(f"time limit: stopped after iteration {it} of {planned} ({time.perf_counter() - t_enter:.0f} s of "
+                f"log.time_limit_s={cfg.log.time_limit_s:g}), checkpoint saved; continue with --resume --run-dir {run_dir}")
+            break
 
     board.close()
     summary.update(last=last, last_return=last_return, eval_return=None if eval_ret is None else eval_ret.tolist(),
-                   train_s=time.perf_counter() - wall0, iterations=it, runner=runner)
-    if chunk_times:
+                   train_s=time.perf_counter() - wall0, iterations=it, runner=runner, stopped=stopped)
+    if chunk_times and not stopped:
         say(f"done: {it} iterations in {summary['train_s']:.1f} s after {compile_s:.1f} s compile; run dir {run_dir}")
     return summary
