@@ -79,6 +79,22 @@ class ReprConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class MA2CLConfig:
+    """MA2CL's auxiliary task (``--variant ma2cl``; spec §10.1, MA2CL's drone configs)."""
+
+    batch_pairs: int = 512
+    """(t, t+1) pairs per auxiliary step (``maska_bsz``); at most the rollout's (T - 1) E."""
+    hidden: int = 512
+    """Projector width (``maska_latent_dim``)."""
+    lr: float = 5e-4
+    """Its own Adam, decayed linearly to 0 over the run."""
+    adam_eps: float = 1e-8
+    max_grad_norm: float = 0.5
+    tau: float = 0.01
+    """EMA rate of the target CNN and projector (``maska_momentum_tau``)."""
+
+
+@dataclasses.dataclass(frozen=True)
 class LogConfig:
     iters_per_chunk: int = 5
     """Training iterations per compiled chunk (one console line each)."""
@@ -115,6 +131,7 @@ class TrainConfig:
     observation, complete them (``env_config``)."""
     ppo: PPOConfig = PPOConfig()
     repr: ReprConfig = ReprConfig()
+    ma2cl: MA2CLConfig = MA2CLConfig()
     log: LogConfig = LogConfig()
     memory_budget_gb: float = 0.0
     """Refuse rollout buffers larger than this (0 = 60 % of the device's memory)."""
@@ -210,7 +227,7 @@ def from_dict(d: dict) -> TrainConfig:
     if "obs_noise_std" in env:
         env["obs_noise_std"] = tuple(env["obs_noise_std"])
     d["env"] = EnvOptions(**env)
-    for name, cls in (("ppo", PPOConfig), ("repr", ReprConfig), ("log", LogConfig)):
+    for name, cls in (("ppo", PPOConfig), ("repr", ReprConfig), ("ma2cl", MA2CLConfig), ("log", LogConfig)):
         if name in d:
             d[name] = cls(**d[name])
     return TrainConfig(**d)
@@ -358,6 +375,11 @@ def validate(cfg: TrainConfig) -> None:
         if isinstance(v, bool) or not isinstance(v, int) or v < 0:
             raise ConfigError(f"log.{name} must be an integer >= 0 (0 = never / only at the end), got {v!r}")
     _in_range("log.time_limit_s", cfg.log.time_limit_s, 0.0, math.inf)
+    _positive_int("ma2cl.batch_pairs", cfg.ma2cl.batch_pairs)
+    _positive_int("ma2cl.hidden", cfg.ma2cl.hidden)
+    for name in ("lr", "adam_eps", "max_grad_norm"):
+        _in_range(f"ma2cl.{name}", getattr(cfg.ma2cl, name), 0.0, math.inf, low_open=True)
+    _in_range("ma2cl.tau", cfg.ma2cl.tau, 0.0, 1.0)
     _in_range("ppo.gamma", cfg.ppo.gamma, 0.0, 1.0)
     _in_range("ppo.gae_lambda", cfg.ppo.gae_lambda, 0.0, 1.0)
     _in_range("ppo.value_norm_beta", cfg.ppo.value_norm_beta, 0.0, 1.0)

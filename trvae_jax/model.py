@@ -10,6 +10,7 @@ functions, so a new variant writes only those. Parameters are a dict of optimise
 
 * latent variants (``trvae``, ``vae``, ``ae``): ``encoder``, ``decoder``, ``actor``, ``critic``;
 * ``pixels``: ``actor`` (its own CNN) and ``critic`` (a CNN on the 4N-channel stacked frames);
+  ``ma2cl`` the same, with MA2CL's auxiliary state beside them (``TrainState.aux``);
 * ``truestate``: ``actor`` and ``critic`` MLPs on the KIN state.
 """
 
@@ -23,7 +24,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from trvae_jax import distributions as dist
-from trvae_jax import losses, networks
+from trvae_jax import losses, ma2cl, networks
 from trvae_jax.config import TrainConfig
 from trvae_jax.variants import get as get_variant
 from trvae_jax.variants import register
@@ -50,6 +51,9 @@ class Model(NamedTuple):
     encoder_terms: Callable | None = None
     """loss metrics -> {term: weighted loss} of every term that reaches the encoder (their sum is
     the encoder's part of the total loss); latent variants only."""
+    auxiliary: Any = None
+    """An auxiliary task with its own parameters and optimiser, run after every PPO minibatch on
+    the whole rollout (``trvae_jax.ma2cl.Auxiliary``); MA2CL only."""
 
 
 def recon_target(obs: Array, key: Array, kind: str) -> Array:
@@ -155,6 +159,13 @@ def make_pixels(cfg: TrainConfig, action_dim: int) -> Model:
 
     return ppo_model(cfg, init=init, policy=policy, critic=critic, features=features, groups=("actor", "critic"),
                      export_groups=("actor",))
+
+
+@register("ma2cl", observation="rgbd",
+          doc="pixel MAPPO + MA2CL's masked-agent contrastive task on the actor CNN (spec §10.1)")
+def make_ma2cl(cfg: TrainConfig, action_dim: int) -> Model:
+    updates = cfg.num_chunks * cfg.log.iters_per_chunk * cfg.ppo.ppo_epoch * cfg.ppo.num_mini_batch
+    return make_pixels(cfg, action_dim)._replace(auxiliary=ma2cl.make(cfg, action_dim, updates))
 
 
 def make_latent(cfg: TrainConfig, action_dim: int, *, head: str, trust_region: bool) -> Model:

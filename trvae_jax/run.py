@@ -196,6 +196,8 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
                 f"pi {_fmt(last['policy_loss'])}  v {_fmt(last['value_loss'])}")
         if "recon" in last:
             line += f"  rec {_fmt(last['recon'])}"
+        if "ma2cl_loss" in last:
+            line += f"  ma2cl {_fmt(last['ma2cl_loss'])}"
         if "posterior_loss" in last:
             line += f"  post {_fmt(last['posterior_loss'])}"
         steady = chunk_times[1:] or chunk_times

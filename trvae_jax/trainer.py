@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import functools
 import itertools
 from typing import Any, Callable, NamedTuple
 
@@ -37,6 +38,7 @@ class TrainState:
     opt_state: Any
     phi_old: Any  # encoder params at the start of the iteration (TRVAE anchor); None otherwise
     value_norm: losses.ValueNormState
+    aux: Any = None  # the auxiliary task's parameters, targets and optimiser (MA2CL); None otherwise
 
 
 @struct.dataclass
@@ -123,6 +125,8 @@ def make_train(cfg: TrainConfig) -> Trainer:
 
     def init(key) -> RunnerState:
         k_params, k_env, k_run = jax.random.split(key, 3)
+        if model.auxiliary is not None:
+            k_params, k_aux = jax.random.split(k_params)
         params = model.init(k_params, n)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, e))
         train = TrainState(
@@ -130,6 +134,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
             opt_state=optimizer.init(params),
             phi_old=params["encoder"] if has_encoder else None,
             value_norm=losses.value_norm_init(),
+            aux=model.auxiliary.init(k_aux, params) if model.auxiliary is not None else None,
         )
         return RunnerState(train, env_state, k_run, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 
@@ -145,8 +150,11 @@ def make_train(cfg: TrainConfig) -> Trainer:
 
         return jax.lax.scan(step, env_state, jax.random.split(key, t))
 
-    def update_minibatch(train, xs):
+    def update_minibatch(aux_data, train, xs):
+        """One PPO step on a minibatch, then the auxiliary task's step on the whole rollout."""
         mb, k_loss = xs
+        if model.auxiliary is not None:
+            k_loss, k_aux = jax.random.split(k_loss)
         vn = losses.value_norm_update(train.value_norm, mb["return"], beta=pc.value_norm_beta)
         batch = dict(mb)
         batch["target"] = losses.value_norm_normalize(vn, mb["return"])
@@ -157,7 +165,11 @@ def make_train(cfg: TrainConfig) -> Trainer:
             metrics[f"grad_norm/{g}"] = optax.global_norm(grads[g])
         updates, opt_state = optimizer.update(grads, train.opt_state, train.params)
         params = optax.apply_updates(train.params, updates)
-        return train.replace(params=params, opt_state=opt_state, value_norm=vn), metrics
+        aux = train.aux
+        if model.auxiliary is not None:
+            params, aux, aux_metrics = model.auxiliary.update(params, aux, aux_data, k_aux)
+            metrics.update(aux_metrics)
+        return train.replace(params=params, opt_state=opt_state, value_norm=vn, aux=aux), metrics
 
     def iteration(runner: RunnerState, _):
         train = runner.train
@@ -180,12 +192,14 @@ def make_train(cfg: TrainConfig) -> Trainer:
         data["return"] = flat(returns)
 
         perm_keys, loss_keys = update_keys(k_upd, pc.ppo_epoch, pc.num_mini_batch)
+        aux_data = None if model.auxiliary is None else {"pixels": traj.obs["pixels"], "action": traj.action,
+                                                        "done": traj.done}
 
         def epoch(train, xs):
             k_perm, k_losses = xs
             perm = jax.random.permutation(k_perm, t * e)
             mbs = jax.tree.map(lambda x: x[perm].reshape((pc.num_mini_batch, m_pairs) + x.shape[1:]), data)
-            return jax.lax.scan(update_minibatch, train, (mbs, k_losses))
+            return jax.lax.scan(functools.partial(update_minibatch, aux_data), train, (mbs, k_losses))
 
         train, metrics = jax.lax.scan(epoch, train, (perm_keys, loss_keys))
         metrics = jax.tree.map(jnp.mean, metrics)

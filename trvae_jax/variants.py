@@ -3,7 +3,7 @@
 A variant is one factory ``make(cfg, action_dim) -> Model`` registered under a name with the
 observation it learns from. The trainer, the checkpoints, the policy export and the config
 validation only ask the registry, never compare variant strings. The built-in variants
-(``trvae``, ``vae``, ``ae``, ``pixels``, ``truestate``) are registered by ``trvae_jax.model``;
+(``trvae``, ``vae``, ``ae``, ``pixels``, ``ma2cl``, ``truestate``) are registered by ``trvae_jax.model``;
 a variant of your own plugs in the same way::
 
     from trvae_jax.model import Model
@@ -36,8 +36,7 @@ class Variant:
 
 _REGISTRY: dict[str, Variant] = {}
 # Names the paper uses that are not built yet, with the reason shown to a user who asks for one.
-PLANNED = {"ma2cl": "the MA2CL auxiliary loss (spec §10.1) is not implemented yet",
-           "mat": "the Multi-Agent Transformer baseline is not implemented yet"}
+PLANNED = {"mat": "the Multi-Agent Transformer baseline is not implemented yet"}
 
 
 def register(name: str, *, observation: str, doc: str = "") -> Callable:
