@@ -33,7 +33,7 @@ def test_paper_preset_is_the_spec_table():
 
 
 @pytest.mark.parametrize("bad, match", [
-    (dict(task="swarm"), "unknown task"), (dict(variant="sac"), "unknown variant"), (dict(variant="mat"), "not implemented"),
+    (dict(task="swarm"), "unknown task"), (dict(variant="sac"), "unknown variant"),
     (dict(agents=0), "agents must be"), (dict(ppo={"num_mini_batch": 3}), "do not divide"),
     (dict(ppo={"num_envs": 100000}), "rollout buffer needs"), (dict(action="XYZ"), "action layer"),
     (dict(env={"contact_solve": "dense"}), "contact_solve='dense'"), (dict(log={"eval_every": -1}), "log.eval_every"),

@@ -13,13 +13,11 @@ from trvae_jax.trainer import make_train, seed_keys
 
 
 def test_builtins_and_their_observations():
-    assert set(variants.names()) >= {"trvae", "vae", "ae", "pixels", "ma2cl", "truestate"}
+    assert set(variants.names()) >= {"trvae", "vae", "ae", "pixels", "ma2cl", "mat", "truestate"}
     obs = {n: variants.get(n).observation for n in ("trvae", "vae", "ae", "pixels", "truestate")}
     assert obs == {"trvae": "rgbd", "vae": "rgbd", "ae": "rgbd", "pixels": "rgbd", "truestate": "kin"}
     with pytest.raises(KeyError, match="unknown variant 'sac'; known: .*trvae"):
         variants.get("sac")
-    with pytest.raises(KeyError, match="'mat': the Multi-Agent Transformer"):
-        variants.get("mat")
     with pytest.raises(ValueError, match="observation must be one of"):
         variants.register("x", observation="lidar")
 

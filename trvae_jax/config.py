@@ -178,6 +178,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "ppo": {"num_envs": 2, "num_steps": 64, "ppo_epoch": 1, "num_mini_batch": 2},
         "log": {"iters_per_chunk": 2, "eval_every": 4, "eval_episodes": 2, "checkpoint_every": 1},
     },
+    # MAT's own PPO settings in MA2CL's drone config (configs/mat/drone/*.yaml); docs/baselines.md
+    "mat-ref": {"ppo": {"ppo_epoch": 10, "num_mini_batch": 1, "clip_eps": 0.05, "adam_eps": 1e-5}},
     # many envs and short rollouts for GPUs (spec §12 "suggested start")
     "throughput": {
         "total_steps": 20_000_000,

@@ -15,15 +15,25 @@ def sample(key: Array, mean: Array, std: Array) -> Array:
     return mean + std * jax.random.normal(key, mean.shape, mean.dtype)
 
 
+def log_prob_per_dim(action: Array, mean: Array, std: Array) -> Array:
+    """log N(a_j; mean_j, std_j) for every action dimension: [..., A]."""
+    z = (action - mean) / std
+    return -0.5 * z * z - jnp.log(std) - _HALF_LOG_2PI
+
+
 def log_prob(action: Array, mean: Array, std: Array) -> Array:
     """log pi(a), summed over the action axis: [..., A] -> [...]."""
-    z = (action - mean) / std
-    return jnp.sum(-0.5 * z * z - jnp.log(std) - _HALF_LOG_2PI, axis=-1)
+    return jnp.sum(log_prob_per_dim(action, mean, std), axis=-1)
+
+
+def entropy_per_dim(std: Array) -> Array:
+    """0.5 + 0.5 log(2 pi) + log std_j for every dimension."""
+    return 0.5 + _HALF_LOG_2PI + jnp.log(std)
 
 
 def entropy(std: Array) -> Array:
     """sum_j 0.5 + 0.5 log(2 pi) + log std_j, over the last axis."""
-    return jnp.sum(0.5 + _HALF_LOG_2PI + jnp.log(std), axis=-1)
+    return jnp.sum(entropy_per_dim(std), axis=-1)
 
 
 def reparam_latent(key: Array, mean: Array, log_std: Array) -> Array:

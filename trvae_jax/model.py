@@ -168,6 +168,14 @@ def make_ma2cl(cfg: TrainConfig, action_dim: int) -> Model:
     return make_pixels(cfg, action_dim)._replace(auxiliary=ma2cl.make(cfg, action_dim, updates))
 
 
+@register("mat", observation="rgbd",
+          doc="Multi-Agent Transformer: CNN + encoder over agents, auto-regressive action decoder (docs/baselines.md)")
+def make_mat(cfg: TrainConfig, action_dim: int) -> Model:
+    from trvae_jax import mat
+
+    return mat.make(cfg, action_dim)
+
+
 def make_latent(cfg: TrainConfig, action_dim: int, *, head: str, trust_region: bool) -> Model:
     """A shared image encoder with a decoder; actor and central critic on the latents (spec §3.1-§3.5).
 

@@ -47,8 +47,8 @@ class Transition:
 
     obs: dict  # the stored observation: {"pixels": u8[T, E, N, H, W, C]} or {"state", "global_state"}
     action: jax.Array  # f32[T, E, N, A] sampled, unclipped
-    log_prob: jax.Array  # f32[T, E, N]
-    value: jax.Array  # f32[T, E] critic output, normalised
+    log_prob: jax.Array  # f32[T, E, N] (MAT: [T, E, N, A], per action dimension)
+    value: jax.Array  # f32[T, E] critic output, normalised (MAT: [T, E, N], per agent)
     reward: jax.Array  # f32[T, E] team reward
     done: jax.Array  # bool[T, E] the episode ended with this step
     episode_return: jax.Array  # f32[T, E] return of the episode that ended at this step, else 0
@@ -77,7 +77,9 @@ class Trainer(NamedTuple):
 def make_optimizer(cfg: TrainConfig, groups: tuple[str, ...]) -> optax.GradientTransformation:
     """One clip(0.5) -> [decoder weight decay] -> Adam(eps 1e-6) chain per parameter group (spec §8)."""
     pc, rc = cfg.ppo, cfg.repr
-    lrs = {"actor": pc.actor_lr, "critic": pc.critic_lr, "encoder": rc.encoder_lr, "decoder": rc.decoder_lr}
+    # "transformer": MAT's one network (actor and critic in one), at the actor's rate as MAT's ``lr``
+    lrs = {"actor": pc.actor_lr, "critic": pc.critic_lr, "encoder": rc.encoder_lr, "decoder": rc.decoder_lr,
+           "transformer": pc.actor_lr}
 
     def chain(group):
         parts = [optax.clip_by_global_norm(pc.max_grad_norm)]
@@ -182,7 +184,10 @@ def make_train(cfg: TrainConfig) -> Trainer:
         vn = train.value_norm
         values = losses.value_norm_denormalize(vn, traj.value)  # [T, E]
         boot = losses.value_norm_denormalize(vn, last_value)
-        adv, returns = losses.gae(traj.reward, values, traj.done, boot, gamma=pc.gamma, lam=pc.gae_lambda)
+        reward, done = traj.reward, traj.done
+        if values.ndim == 3:  # a value per agent (MAT): each agent's GAE on the team reward
+            reward, done = (jnp.broadcast_to(x[..., None], values.shape) for x in (reward, done))
+        adv, returns = losses.gae(reward, values, done, boot, gamma=pc.gamma, lam=pc.gae_lambda)
         adv_n = (adv - adv.mean()) / (adv.std() + 1e-5)
 
         flat = lambda x: x.reshape((t * e,) + x.shape[2:])  # noqa: E731  [T, E, ...] -> [T*E, ...]

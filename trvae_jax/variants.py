@@ -3,7 +3,7 @@
 A variant is one factory ``make(cfg, action_dim) -> Model`` registered under a name with the
 observation it learns from. The trainer, the checkpoints, the policy export and the config
 validation only ask the registry, never compare variant strings. The built-in variants
-(``trvae``, ``vae``, ``ae``, ``pixels``, ``ma2cl``, ``truestate``) are registered by ``trvae_jax.model``;
+(``trvae``, ``vae``, ``ae``, ``pixels``, ``ma2cl``, ``mat``, ``truestate``) are registered by ``trvae_jax.model``;
 a variant of your own plugs in the same way::
 
     from trvae_jax.model import Model
@@ -36,7 +36,7 @@ class Variant:
 
 _REGISTRY: dict[str, Variant] = {}
 # Names the paper uses that are not built yet, with the reason shown to a user who asks for one.
-PLANNED = {"mat": "the Multi-Agent Transformer baseline is not implemented yet"}
+PLANNED: dict[str, str] = {}
 
 
 def register(name: str, *, observation: str, doc: str = "") -> Callable:
