@@ -148,7 +148,7 @@ def shift(action: Array) -> Array:
 
 def make(cfg: TrainConfig, action_dim: int):
     """The ``Model`` of the MAT variant (see ``trvae_jax.model``)."""
-    from trvae_jax.model import C, H, W, Model
+    from trvae_jax.model import C, H, Model, W
 
     pc = cfg.ppo
     net = MAT(action_dim)
