@@ -112,6 +112,29 @@ def test_evaluate_writes_eval_json_and_a_video(smoke_run):
     assert np.abs(png - decoded[120].astype(int)).mean() < 6.0
 
 
+@pytest.mark.parametrize("variant", ["ma2cl", "mat"])
+def test_cpu_smoke_baselines(tmp_path, variant):
+    """The two baselines train through train.py at smoke size (2 agents), with
+    their own metrics in the run dir, and their policy export acts."""
+    run_dir = tmp_path / variant
+    p = _train("--agents", "2", "--preset", "cpu-smoke", "--variant", variant, "--run-dir", str(run_dir))
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert math.isfinite(_finite_return(p.stdout)), p.stdout
+    _check_run_dir(run_dir, variant)
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    if variant == "ma2cl":  # the auxiliary loss near chance (log of B N candidates) at the start
+        losses = [r["train/ma2cl_loss"] for r in rows if "train/ma2cl_loss" in r]
+        assert len(losses) == 4 and all(0.5 * math.log(126 * 2) < x < 2 * math.log(126 * 2) for x in losses), losses
+    from trvae_jax.checkpoint import load_policy
+
+    act = load_policy(str(run_dir))
+    import numpy as np
+
+    obs = np.zeros((3, 2, 48, 64, 4), np.uint8)
+    a = np.asarray(act(obs))
+    assert a.shape == (3, 2, 3) and np.isfinite(a).all()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("variant", ["vae", "ae", "pixels", "truestate"])
 def test_cpu_smoke_every_variant(tmp_path, variant):

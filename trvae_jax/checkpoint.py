@@ -204,9 +204,9 @@ def load_policy(path: str, seed_index: int = 0) -> Callable[..., jax.Array]:
 
     def _act_full(params, obs, key, deterministic):
         full = dict(params)
-        if "critic" not in full:  # act() also evaluates the critic: give it zeros of the right shape
-            shapes = jax.eval_shape(lambda k: model.init(k, cfg.agents), jax.random.PRNGKey(0))
-            full["critic"] = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes["critic"])
+        shapes = jax.eval_shape(lambda k: model.init(k, cfg.agents), jax.random.PRNGKey(0))
+        for g in set(shapes) - set(full):  # act() also evaluates the critic: zeros of the right shape
+            full[g] = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes[g])
         lead = obs.pixels.shape[:-4] if obs.pixels is not None else obs.state.shape[:-2]
         flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[len(lead):]), obs)
         a, lp, v = model.act(full, flat, key, deterministic)
