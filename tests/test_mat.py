@@ -21,6 +21,14 @@ def _model(agents):
     return cfg, model, model.init(jax.random.PRNGKey(0), agents)
 
 
+def _scrambled(params, scale=0.5):
+    """Every parameter redrawn N(0, scale^2): at init the 0.01 gains make attention nearly uniform
+    and nearly silent, which would hide a leak between agents below any tolerance."""
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.PRNGKey(42), len(leaves))
+    return jax.tree.unflatten(tree, [scale * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves)])
+
+
 def _pixels(key, b, n):
     return jax.random.randint(key, (b, n, 48, 64, 4), 0, 255).astype(jnp.uint8)
 
@@ -34,6 +42,7 @@ def _decode(params, pixels, action):
 @pytest.mark.parametrize("agents", [1, 4, 7])
 def test_agent_k_depends_only_on_the_actions_of_agents_before_it(agents):
     _, _, params = _model(agents)
+    params = _scrambled(params)
     px = _pixels(jax.random.PRNGKey(1), 2, agents)
     a = jax.random.normal(jax.random.PRNGKey(2), (2, agents, 3))
     mean, std = _decode(params, px, a)
@@ -41,9 +50,9 @@ def test_agent_k_depends_only_on_the_actions_of_agents_before_it(agents):
     for k in range(agents):
         b = a.at[:, k:].add(5.0)  # perturb agent k and every later agent
         mean_b, _ = _decode(params, px, b)
-        np.testing.assert_allclose(mean_b[:, : k + 1], mean[:, : k + 1], rtol=1e-5, atol=1e-6)  # <= k unchanged
+        np.testing.assert_allclose(mean_b[:, : k + 1], mean[:, : k + 1], rtol=1e-5, atol=1e-5)  # <= k unchanged
         if k + 1 < agents:
-            assert not np.allclose(mean_b[:, k + 1:], mean[:, k + 1:])  # later agents see it
+            assert np.abs(mean_b[:, k + 1:] - mean[:, k + 1:]).max() > 1e-4  # later agents see it
 
 
 @pytest.mark.parametrize("agents", [1, 4, 7])
@@ -51,6 +60,7 @@ def test_acting_agent_by_agent_matches_the_parallel_decoding_of_its_own_actions(
     """The lax.scan over agents samples a_i from the decoder fed a_<i; decoding those actions
     in parallel gives back the same means and log-probs (what the PPO loss relies on)."""
     _, model, params = _model(agents)
+    params = _scrambled(params, 0.2)
     px = _pixels(jax.random.PRNGKey(3), 5, agents)
     action, logp, v = model.act(params, SimpleNamespace(pixels=px), jax.random.PRNGKey(4))
     assert action.shape == (5, agents, 3) and logp.shape == (5, agents, 3) and v.shape == (5, agents)
