@@ -48,6 +48,10 @@ def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
     ap.add_argument("--iters-per-chunk", type=int, default=None, help="iterations per compiled chunk / console line")
     ap.add_argument("--eval-every", type=int, default=None, help="deterministic evaluation every k iterations (0: never)")
     ap.add_argument("--tensorboard", action="store_true", help="also write TensorBoard events to <run-dir>/tb")
+    ap.add_argument("--devices", default=None, metavar="N|all",
+                    help="spread the one program over N local devices (default 1; trvae_jax/parallel.py)")
+    ap.add_argument("--device-mode", choices=("data", "members"), default=None,
+                    help="data: each seed's envs split over the devices (default); members: the seeds split")
     ap.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                     help="log.time_limit_s: stop cleanly with a checkpoint before this many seconds; --resume continues")
     ap.add_argument("--run-dir", default=None, help="default: runs/<task>-<agents>a-<variant>-<time>")
@@ -85,6 +89,17 @@ def main(argv=None) -> int:
                 seed=args.seed, num_seeds=args.num_seeds, ppo=ppo, log=log, repr=rep, env=env)
     if args.total_steps is not None:
         over["total_steps"] = args.total_steps
+    if args.devices is not None:
+        if args.devices == "all":
+            import jax
+
+            over["devices"] = len(jax.local_devices())
+        elif args.devices.isdigit():
+            over["devices"] = int(args.devices)
+        else:
+            ap.error(f"--devices takes a number or 'all', got {args.devices!r}")
+    if args.device_mode is not None:
+        over["device_mode"] = args.device_mode
     try:
         cfg = make_config(args.preset, **merge(over, parse_sets(args.sets)))
         from trvae_jax.run import run

@@ -28,7 +28,7 @@ from flax import serialization
 from trvae_jax import config as config_lib
 
 # Fields that may differ between a checkpoint and the run that resumes it.
-RESUMABLE_DIFFERENCES = ("total_steps", "log", "memory_budget_gb")
+RESUMABLE_DIFFERENCES = ("total_steps", "log", "memory_budget_gb", "devices", "device_mode")
 
 
 class CheckpointError(RuntimeError):

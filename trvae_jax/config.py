@@ -133,6 +133,10 @@ class TrainConfig:
     repr: ReprConfig = ReprConfig()
     ma2cl: MA2CLConfig = MA2CLConfig()
     log: LogConfig = LogConfig()
+    devices: int = 1
+    """Local devices the one program spreads over (``trvae_jax.parallel``)."""
+    device_mode: str = "data"
+    """'data' (each seed's envs split over the devices) or 'members' (the seeds split)."""
     memory_budget_gb: float = 0.0
     """Refuse rollout buffers larger than this (0 = 60 % of the device's memory)."""
 

@@ -31,7 +31,7 @@ PAPER = {
                      "pixels": (-55.0, None)},
 }
 # Config fields that never make a method different (bookkeeping, budget, seeds, sizes of logs).
-_IGNORED = ("seed", "num_seeds", "total_steps", "preset", "memory_budget_gb", "log.", "task", "agents", "action",
+_IGNORED = ("seed", "num_seeds", "total_steps", "preset", "memory_budget_gb", "devices", "device_mode", "log.", "task", "agents", "action",
             "variant")
 MAX_POINTS = 200
 FINAL_FRACTION = 0.1

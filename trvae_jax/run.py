@@ -18,6 +18,7 @@ import numpy as np
 
 from trvae_jax import __version__
 from trvae_jax import checkpoint as ckpt
+from trvae_jax import parallel
 from trvae_jax import config as config_lib
 from trvae_jax.trainer import make_train, seed_keys
 
@@ -130,8 +131,11 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
         f"{planned * cfg.steps_per_iteration:,} env steps per seed)")
     say(f"trvae-jax {cfg.variant} on {cfg.task_name}, {cfg.agents} agents, {cfg.action.upper()}, preset {cfg.preset}, "
         f"{cfg.num_seeds} seed(s) x {cfg.ppo.num_envs} envs x {cfg.ppo.num_steps} steps; "
-        f"{cfg.num_iterations} iterations{planned_note}; rollout buffer {gb:.3f} GB; device {jax.devices()[0].device_kind}")
+        f"{cfg.num_iterations} iterations{planned_note}; rollout buffer {gb:.3f} GB; device "
+        + (f"{jax.devices()[0].device_kind}" if cfg.devices == 1 else
+           f"{cfg.devices} x {jax.devices()[0].device_kind} ({cfg.device_mode} parallel)"))
     trainer = make_train(cfg)
+    parallel.check(cfg)
     runner = trainer.init_seeds(seed_keys(cfg))
     wall_offset = 0.0  # wall-clock seconds of the run before this process (resumed runs)
     metrics_path = os.path.join(run_dir, "metrics.jsonl")
@@ -145,6 +149,7 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump({"config": config_lib.to_dict(cfg), "versions": _versions()}, f, indent=1)
 
+    runner = parallel.place(runner, cfg)  # on cfg.devices devices (a checkpoint of N resumes on M)
     start_it = int(np.asarray(runner.iteration)[0])
     per_chunk = cfg.log.iters_per_chunk
     if start_it >= planned:
@@ -171,6 +176,7 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
     while it < planned:
         tc = time.perf_counter()
         runner, metrics = compiled(runner)
+        runner = parallel.place(runner, cfg)
         metrics = jax.device_get(metrics)  # [K, iters] scalars only
         dt = time.perf_counter() - tc
         chunk_times.append(dt)
