@@ -16,9 +16,8 @@ import time
 import jax
 import numpy as np
 
-from trvae_jax import __version__
+from trvae_jax import __version__, parallel
 from trvae_jax import checkpoint as ckpt
-from trvae_jax import parallel
 from trvae_jax import config as config_lib
 from trvae_jax.trainer import make_train, seed_keys
 
