@@ -45,3 +45,14 @@ def test_a_registered_variant_trains_like_the_one_it_wraps():
     # ... and the larger entropy coefficient shows in the total loss by exactly (0.5 - 0.01) * entropy
     d = out["test_greedy"]["total_loss"] - out["truestate"]["total_loss"]
     np.testing.assert_allclose(d, -(0.5 - 0.01) * out["truestate"]["entropy"], rtol=1e-5)
+
+
+def test_the_networks_input_shapes_are_the_envs_observation():
+    """model.H, W, C and KIN_DIM (what the networks are built for) against the env's own spec."""
+    import envs
+    from trvae_jax import model
+
+    for obs, field in (("rgbd", "pixels"), ("kin", "state")):
+        spec = envs.MAQCEnv(envs.MAQCConfig(num_agents=3, obs=obs)).observation_spec()
+        want = (model.H, model.W, model.C) if field == "pixels" else (model.KIN_DIM,)
+        assert getattr(spec, field).shape == (3, *want)

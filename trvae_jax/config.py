@@ -314,7 +314,10 @@ def merge(base: dict, over: dict) -> dict:
 
 def rollout_bytes(cfg: TrainConfig) -> int:
     """Bytes of the uint8 image buffer of one iteration, all seeds (spec §4 layout)."""
-    per_obs = 48 * 64 * 4 if cfg.pixels else 4 * 12 * (cfg.agents + 1)
+    from envs.maqc.camera import IMAGE_SHAPE
+    from envs.maqc.tasks import KIN_DIM
+
+    per_obs = math.prod(IMAGE_SHAPE) if cfg.pixels else 4 * KIN_DIM * (cfg.agents + 1)
     return (cfg.ppo.num_steps + 1) * cfg.ppo.num_envs * cfg.agents * per_obs * cfg.num_seeds
 
 

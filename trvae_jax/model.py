@@ -23,13 +23,15 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from envs.maqc.camera import IMAGE_SHAPE
+from envs.maqc.tasks import KIN_DIM
 from trvae_jax import distributions as dist
 from trvae_jax import losses, ma2cl, networks
 from trvae_jax.config import TrainConfig
 from trvae_jax.variants import get as get_variant
 from trvae_jax.variants import register
 
-H, W, C = 48, 64, 4
+H, W, C = IMAGE_SHAPE
 
 
 class Model(NamedTuple):
@@ -96,7 +98,7 @@ def ppo_model(cfg: TrainConfig, *, init, policy, critic, features, groups, expor
     def loss(params, phi_old, batch, key):
         """Total minibatch loss L_pi + L_H + c_V L_V + L_repr (spec §7) and its metrics.
 
-        batch: ``pixels`` [M, N, H, W, C] (or ``state`` [M, N, 12], ``global_state`` [M, N, G]),
+        batch: ``pixels`` [M, N, H, W, C] (or ``state`` [M, N, KIN_DIM], ``global_state`` [M, N, G]),
         ``action`` [M, N, A], ``log_prob`` [M, N], ``value`` [M] (rollout, normalised),
         ``target`` [M] (normalised return), ``advantage`` [M] (normalised).
         """
@@ -120,7 +122,8 @@ def make_truestate(cfg: TrainConfig, action_dim: int) -> Model:
 
     def init(key, num_agents=cfg.agents):
         ka, kc = jax.random.split(key)
-        return {"actor": actor.init(ka, jnp.zeros((1, 12))), "critic": critic_net.init(kc, jnp.zeros((1, 12 * num_agents)))}
+        return {"actor": actor.init(ka, jnp.zeros((1, KIN_DIM))),
+                "critic": critic_net.init(kc, jnp.zeros((1, KIN_DIM * num_agents)))}
 
     def policy(params, obs, key, deterministic):
         return (*actor.apply(params["actor"], obs.state), None)

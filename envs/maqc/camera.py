@@ -51,6 +51,10 @@ class CameraConfig:
     shadows: bool = True
 
 
+IMAGE_SHAPE = (CameraConfig.height, CameraConfig.width, 4)
+"""One drone's observation frame (height, width, RGB-D channels): what the networks are built for."""
+
+
 @dataclasses.dataclass(frozen=True)
 class DroneShape:
     """Body-frame primitive proxy of the Crazyflie 2.x visual mesh (metres; the mesh is not in shared/).

@@ -38,6 +38,10 @@ def agent_rewards(task: str, pos: Array, reward_form: str = "code") -> Array:
     return jnp.concatenate([leader, followers])
 
 
+KIN_DIM = 12
+"""Length of one drone's KIN observation (position, rpy, velocity, angular velocity)."""
+
+
 def kin_obs(task: str, pos: Array, rpy: Array, vel: Array, ang_vel: Array) -> Array:
     """The 12-dim KIN observation per drone [A, 12] (spec §7.2, MA2CL variant)."""
     max_xy, max_z, max_v_xy, max_v_z = 15.0, 5.0, 3.0, 1.0
