@@ -53,7 +53,7 @@ def main(argv=None):
     steps = cfg.steps_per_iteration * args.iters_per_chunk * cfg.num_seeds
     full = comp + cfg.num_iterations / args.iters_per_chunk * dt
     dev = jax.devices()[0].device_kind
-    print(f"{dev}: {args.preset} {args.variant} ppo={args.ppo} set={args.set} {args.task} N={args.agents} seeds={cfg.num_seeds} E={cfg.ppo.num_envs} "
+    print(f"{dev}: {args.preset} {args.variant} set={args.sets} {args.task} N={args.agents} seeds={cfg.num_seeds} E={cfg.ppo.num_envs} "
           f"T={cfg.ppo.num_steps}: compile {comp:.1f} s, {dt / args.iters_per_chunk:.2f} s per iteration, "
           f"{steps / dt:,.0f} env steps/s (all seeds); full budget {cfg.budget:,} steps/seed = {cfg.num_iterations} "
           f"iterations: {full / 60:.1f} min extrapolated (chunk times {[round(t, 2) for t in times]}); "
