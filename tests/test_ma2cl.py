@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from trvae_jax import config, ma2cl
+from trvae_jax import config, ma2cl, mat
 from trvae_jax.model import make_model
 
 
@@ -82,13 +82,15 @@ def test_ema_is_tau_online_plus_one_minus_tau_target():
 
 
 def test_encode_block_is_post_layernorm_self_attention():
-    """One head: x1 = LN(x + P softmax(Q K^T / sqrt(d)) V), out = LN(x1 + M2 gelu(M1 x1)), in NumPy."""
-    blk = ma2cl.EncodeBlock()
+    """MAT's block, which MA2CL's predictor uses. One head: x1 = LN(x + P softmax(Q K^T / sqrt(d)) V),
+    out = LN(x1 + M2 gelu(M1 x1)), in NumPy."""
+    blk = mat.EncodeBlock()
     x = jax.random.normal(jax.random.PRNGKey(0), (2, 3, 6))
     params = blk.init(jax.random.PRNGKey(1), x)
     p = jax.tree.map(lambda y: np.asarray(y, np.float64), params["params"])
-    p["query"]["kernel"] = p["query"]["kernel"] * 100  # make the attention pattern non-uniform
+    p["attn"]["query"]["kernel"] = p["attn"]["query"]["kernel"] * 100  # make the attention pattern non-uniform
     params = {"params": jax.tree.map(jnp.asarray, p)}
+    p.update(p.pop("attn"))  # query, key, value, proj beside the block's own layers
 
     def dense(name, y):
         return y @ p[name]["kernel"] + p[name]["bias"]

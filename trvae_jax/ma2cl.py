@@ -3,7 +3,7 @@
 After every PPO minibatch step, ``update`` draws (t, t+1) pairs from the rollout, masks one agent
 per pair ("last": its t+1 frame and action are replaced by its t ones), predicts the masked
 agent's t+1 representation from all agents' (masked) frames and actions with a projector, a
-sinusoidal agent embedding and one post-LN transformer block, and scores the prediction against
+sinusoidal agent embedding and one post-LN transformer block (MAT's ``EncodeBlock``), and scores the prediction against
 an EMA target encoder's representations of all unmasked t+1 frames with CURL's bilinear
 contrastive loss. Its own Adam (linear decay to 0) updates the projector, the block, ``W`` and
 the actor CNN; then the targets (CNN + pixel head, projector) track the online ones by EMA. The
@@ -27,6 +27,7 @@ from jax import Array
 
 from trvae_jax import networks
 from trvae_jax.config import TrainConfig
+from trvae_jax.mat import EncodeBlock
 
 
 def positional_embedding(num: int, dim: int) -> Array:
@@ -63,30 +64,6 @@ class Projector(nn.Module):
         return _torch_dense(self.out, self.hidden, "fc2")(x)
 
 
-class EncodeBlock(nn.Module):
-    """MAT's ``EncodeBlock``: x = LN(x + Attn(x)), x = LN(x + MLP(x)); unmasked attention over
-    the agent axis (axis -2). q, k, v, out and the MLP's second layer have orthogonal gain 0.01,
-    the MLP's first the ReLU gain; biases 0."""
-
-    heads: int = 1
-
-    @nn.compact
-    def __call__(self, x: Array) -> Array:
-        d = x.shape[-1]
-        if d % self.heads:
-            raise ValueError(f"EncodeBlock: width {d} is not divisible by {self.heads} heads")
-        dense = lambda name, gain=0.01: networks._dense(d, gain, name=name)  # noqa: E731
-        hs = d // self.heads
-        split = lambda y: y.reshape(y.shape[:-1] + (self.heads, hs))  # noqa: E731  [..., L, h, hs]
-        q, k, v = split(dense("query")(x)), split(dense("key")(x)), split(dense("value")(x))
-        att = jax.nn.softmax(jnp.einsum("...qhd,...khd->...hqk", q, k) / math.sqrt(hs), axis=-1)
-        y = jnp.einsum("...hqk,...khd->...qhd", att, v).reshape(x.shape)
-        x = nn.LayerNorm(epsilon=1e-5, name="ln1")(x + dense("proj")(y))
-        m = networks._dense(d, networks.RELU_GAIN, name="mlp1")(x)
-        m = networks._dense(d, 0.01, name="mlp2")(nn.gelu(m, approximate=False))
-        return nn.LayerNorm(epsilon=1e-5, name="ln2")(x + m)
-
-
 class Predictor(nn.Module):
     """h [B, N, 64] and actions [B, N, A] -> predicted t+1 representations [B, N, 64]."""
 
@@ -96,7 +73,7 @@ class Predictor(nn.Module):
     def __call__(self, h: Array, action: Array) -> Array:
         p = Projector(self.hidden, h.shape[-1], name="projector")(h)
         p = p + positional_embedding(h.shape[-2], p.shape[-1])
-        x = EncodeBlock(name="block")(jnp.concatenate([p, action], axis=-1))
+        x = EncodeBlock(name="block")(jnp.concatenate([p, action], axis=-1))  # MAT's block, as MA2CL imports it
         return x[..., : p.shape[-1]]
 
 
@@ -171,16 +148,13 @@ def make(cfg: TrainConfig, action_dim: int, num_updates: int) -> Auxiliary:
     optimizer = optax.chain(optax.clip_by_global_norm(mc.max_grad_norm),
                             optax.adam(optax.linear_schedule(mc.lr, 0.0, max(1, num_updates)), eps=mc.adam_eps))
 
-    def online(params):
-        return {"cnn": params["actor"]["params"]["encoder"], "aux": None}
-
     def init(key, params):
         k_pred, k_tproj, k_w = jax.random.split(key, 3)
         n = cfg.agents
         aux = {"predictor": predictor.init(k_pred, jnp.zeros((1, n, d)), jnp.zeros((1, n, action_dim))),
                "W": jax.random.uniform(k_w, (d, d))}
         target = {"cnn": params["actor"]["params"]["encoder"], "projector": target_projector.init(k_tproj, jnp.zeros((1, d)))}
-        return State(aux, target, optimizer.init({"cnn": online(params)["cnn"], "aux": aux}))
+        return State(aux, target, optimizer.init({"cnn": params["actor"]["params"]["encoder"], "aux": aux}))
 
     def loss(trainable, target, obs_in, act_in, obs_label, labels, weight):
         b, n = act_in.shape[:2]
