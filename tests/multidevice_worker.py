@@ -35,8 +35,8 @@ def chunks(cfg, n=2):
 
 def main(tmp):
     res = {"metrics": {}, "specs": {}}
-    for name, (n, mode) in {"1": (1, "data"), "data2": (2, "data"), "data4": (4, "data"),
-                            "members2": (2, "members")}.items():
+    # (2 devices, data parallel, is the run below that stops and resumes on 4)
+    for name, (n, mode) in {"1": (1, "data"), "data4": (4, "data"), "members2": (2, "members")}.items():
         res["metrics"][name], res["specs"][name] = chunks(cfg_of(n, mode))
     # a checkpoint written on 2 devices resumes on 4, and ends where the 1-device run ends
     whole, moved = os.path.join(tmp, "whole"), os.path.join(tmp, "moved")

@@ -124,7 +124,7 @@ def _setup(agents=3):
 
 def test_ma2cl_updates_the_actor_cnn_and_its_own_parts_only():
     cfg, model, params, state, rollout = _setup()
-    new, new_state, m = model.auxiliary.update(params, state, rollout, jax.random.PRNGKey(3))
+    new, new_state, m = jax.jit(model.auxiliary.update)(params, state, rollout, jax.random.PRNGKey(3))
     moved = lambda a, b: any(bool(jnp.any(x != y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))  # noqa: E731
     assert moved(params["actor"]["params"]["encoder"], new["actor"]["params"]["encoder"])
     assert not moved(params["critic"], new["critic"])  # the critic CNN is untouched

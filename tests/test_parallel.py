@@ -1,5 +1,6 @@
 """--devices: the one program over several devices (trvae_jax/parallel.py), on 4 forced host
-CPU devices: 1, 2 and 4 devices agree, data and member parallel, the sharded chunk compiles
+CPU devices: 1, 2 and 4 devices agree (data parallel on 4, member parallel on 2, and a data
+parallel run on 2 that resumes on 4), the sharded chunk compiles
 once, a checkpoint of 2 devices resumes on 4; bad layouts get a clear error."""
 
 import json
@@ -28,11 +29,11 @@ def multi(tmp_path_factory):
 def test_one_two_and_four_devices_give_the_same_metrics(multi):
     """Same config, same seeds: float reassociation only (sums split over devices)."""
     ref = multi["metrics"]["1"]
-    for name in ("data2", "data4", "members2"):
+    for name in ("data4", "members2"):
         for a, b in zip(ref, multi["metrics"][name]):  # two chunks, the second from the compiled program
             for k in ("value_loss", "policy_loss", "entropy", "reward_mean", "advantage_raw_std"):
                 np.testing.assert_allclose(b[k], a[k], rtol=2e-4, atol=2e-6, err_msg=f"{name} {k}")
-    assert multi["specs"]["data2"] == [None, "devices"]  # envs stay split after a chunk
+    assert multi["specs"]["data4"] == [None, "devices"]  # envs stay split after a chunk
     assert multi["specs"]["members2"] == ["devices"]  # seeds split
 
 
