@@ -37,7 +37,9 @@ def test_paper_preset_is_the_spec_table():
     (dict(agents=0), "agents must be"), (dict(ppo={"num_mini_batch": 3}), "do not divide"),
     (dict(ppo={"num_envs": 100000}), "rollout buffer needs"), (dict(action="XYZ"), "action layer"),
     (dict(env={"contact_solve": "dense"}), "contact_solve='dense'"), (dict(log={"eval_every": -1}), "log.eval_every"),
-    (dict(log={"checkpoint_every": -3}), "log.checkpoint_every"), (dict(ppo={"gamma": 5.0}), "ppo.gamma"),
+    (dict(log={"checkpoint_every": -3}), "log.checkpoint_every"),
+    (dict(log={"keep_checkpoints": -1}), "log.keep_checkpoints"), (dict(log={"time_limit_s": -5.0}), "log.time_limit_s"),
+    (dict(ma2cl={"tau": 2.0}), "ma2cl.tau"), (dict(ma2cl={"batch_pairs": 0}), "ma2cl.batch_pairs"), (dict(ppo={"gamma": 5.0}), "ppo.gamma"),
     (dict(ppo={"actor_lr": float("nan")}), "ppo.actor_lr"), (dict(env={"solver_iterations": 2.7}), "env: solver_iterations must be an integer"),
     (dict(env={"obs_noise_std": (5.0,)}), "obs_noise is 'none'"), (dict(env={"physics": "ODE"}), "env: physics='ODE'"),
 ])

@@ -141,7 +141,7 @@ def make(cfg: TrainConfig, action_dim: int, num_updates: int) -> Auxiliary:
     """MA2CL's task for the pixel-MAPPO actor in ``params["actor"]`` (its CNN: ``encoder``)."""
     mc, pc = cfg.ma2cl, cfg.ppo
     cnn = networks.NatureEncoder(head="pixel")
-    d = 64  # the pixel head's width (MA2CL's n_embd)
+    d = networks.PixelHead.features  # the pixel head's width (MA2CL's n_embd)
     predictor = Predictor(mc.hidden)
     target_projector = Projector(mc.hidden, d)
     num = min(mc.batch_pairs, (pc.num_steps - 1) * pc.num_envs)

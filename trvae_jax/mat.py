@@ -177,7 +177,7 @@ def make(cfg: TrainConfig, action_dim: int):
         p = params["transformer"]
         rep, v = net.apply(p, obs.pixels, method=MAT.encode)
         action, mean = decode_autoregressive(p, rep, key, deterministic)
-        std = net.apply(p, method=lambda m: m.std())  # noqa: E731
+        std = net.apply(p, method=lambda m: m.std())
         # per action dimension, as the reference stores them (its PPO ratio is per dimension)
         return action, dist.log_prob_per_dim(action, mean, std), v
 

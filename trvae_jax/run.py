@@ -103,6 +103,7 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     t_enter = time.perf_counter()  # log.time_limit_s counts from here
     config_lib.validate(cfg)
+    parallel.check(cfg)  # before anything is written: a layout the devices cannot take is refused
     run_dir = run_dir or default_run_dir(cfg)
     if os.path.exists(run_dir) and not os.path.isdir(run_dir):
         raise config_lib.ConfigError(f"--run-dir {run_dir} is a file, not a directory")
@@ -134,7 +135,6 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
         + (f"{jax.devices()[0].device_kind}" if cfg.devices == 1 else
            f"{cfg.devices} x {jax.devices()[0].device_kind} ({cfg.device_mode} parallel)"))
     trainer = make_train(cfg)
-    parallel.check(cfg)
     runner = trainer.init_seeds(seed_keys(cfg))
     wall_offset = 0.0  # wall-clock seconds of the run before this process (resumed runs)
     metrics_path = os.path.join(run_dir, "metrics.jsonl")

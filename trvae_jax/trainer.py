@@ -182,7 +182,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         last_value = model.value(train.params, env_state.obs, k_boot)
 
         vn = train.value_norm
-        values = losses.value_norm_denormalize(vn, traj.value)  # [T, E]
+        values = losses.value_norm_denormalize(vn, traj.value)  # [T, E] (MAT: [T, E, N])
         boot = losses.value_norm_denormalize(vn, last_value)
         reward, done = traj.reward, traj.done
         if values.ndim == 3:  # a value per agent (MAT): each agent's GAE on the team reward
