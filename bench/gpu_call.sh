@@ -5,7 +5,9 @@
 # installs the wheels, continues runs/NAME if it holds a checkpoint (left by an earlier call on the
 # same warm machine, or carried as runs/carry/NAME.tgz), else starts it; trains until
 # --time-limit SECONDS (a clean stop with a checkpoint); then packs runs/NAME, newest checkpoint
-# only, into $OUT/NAME.tgz. Unpack it as runs/carry/NAME.tgz here to carry it to the next call.
+# only, into $OUT/NAME.tgz, split into NAME.tgz.part-00, -01, ... of 15 MB when larger (the device
+# tool returns files of at most 16 MB: a 5-seed TRVAE run dir packs to about 20 MB). Put the parts
+# (or the one archive) in runs/carry/ here and carry that folder: the next call joins and resumes it.
 set -u
 name=$1 limit=$2; shift 2
 t0=$SECONDS
@@ -14,13 +16,20 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
 dir=runs/$name
-if [ ! -d "$dir/checkpoints" ] && [ -f "runs/carry/$name.tgz" ]; then
-  mkdir -p runs && tar xzf "runs/carry/$name.tgz" -C runs || exit 1
+if [ ! -d "$dir/checkpoints" ] && ls runs/carry/"$name".tgz* >/dev/null 2>&1; then
+  if [ -f "runs/carry/$name.tgz" ]; then tar xzf "runs/carry/$name.tgz" -C runs || exit 1
+  else cat runs/carry/"$name".tgz.part-* | tar xz -C runs || exit 1; fi
 fi
 resume=(); ls "$dir"/checkpoints/*.json >/dev/null 2>&1 && resume=(--resume)
 echo "commit $(cat .commit 2>/dev/null || git rev-parse --short HEAD 2>/dev/null); $(nvidia-smi --query-gpu=name --format=csv,noheader | head -1); setup $((SECONDS - t0)) s; ${resume[*]:-fresh start}"
 python3 train.py "$@" --run-dir "$dir" "${resume[@]}" --time-limit "$((limit - (SECONDS - t0)))" \
   --set log.keep_checkpoints=1
 rc=$?
-[ -n "${OUT:-}" ] && tar czf "$OUT/$name.tgz" -C runs "$name" && ls -la "$OUT"
+if [ -n "${OUT:-}" ]; then
+  tar czf "$OUT/$name.tgz" -C runs "$name" || exit 1
+  if [ "$(stat -c %s "$OUT/$name.tgz")" -gt "${PART_BYTES:-15000000}" ]; then
+    split -b "${PART_BYTES:-15000000}" -d "$OUT/$name.tgz" "$OUT/$name.tgz.part-" && rm "$OUT/$name.tgz"
+  fi
+  ls -la "$OUT"
+fi
 exit $rc
