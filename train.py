@@ -4,7 +4,8 @@ Defaults are the paper preset (TRVAE, PID, 2M env steps for flock, 1M for leader
 ``--preset cpu-smoke`` finishes in a minute or two on a laptop CPU; ``--preset throughput`` is
 for GPUs. Any config field is set with ``--set NAME=VALUE`` (``--set repr.beta2=1e-5 --set
 env.reset_controller=true``). Every run directory holds config.json, metrics.jsonl,
-checkpoints/ and policy/.
+checkpoints/ and policy/. ``--grid repr.beta2=0,1e-6`` trains a sweep in one program
+(``trvae_jax/sweep.py``): one run directory per grid point under ``--run-dir``.
 """
 
 from __future__ import annotations
@@ -45,6 +46,9 @@ def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="sets",
                     help="any config field by its dotted name, e.g. ppo.actor_lr=1e-3, repr.rl_latent=mean, "
                          "env.reset_controller=true, log.eval_episodes=4 (repeatable; applied last)")
+    ap.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2,...", dest="grid",
+                    help="a sweep in one program: every value (x every other --grid's) x --num-seeds seeds, one run "
+                         "dir per point under --run-dir (trvae_jax/sweep.py lists the fields that can vary)")
     ap.add_argument("--iters-per-chunk", type=int, default=None, help="iterations per compiled chunk / console line")
     ap.add_argument("--eval-every", type=int, default=None, help="deterministic evaluation every k iterations (0: never)")
     ap.add_argument("--tensorboard", action="store_true", help="also write TensorBoard events to <run-dir>/tb")
@@ -103,13 +107,18 @@ def main(argv=None) -> int:
     try:
         cfg = make_config(args.preset, **merge(over, parse_sets(args.sets)))
         from trvae_jax.run import run
+        from trvae_jax.sweep import parse_grid
 
-        summary = run(cfg, args.run_dir, resume=args.resume, overwrite=args.overwrite)
+        sweep = parse_grid(args.grid) if args.grid else None
+        summary = run(cfg, args.run_dir, resume=args.resume, overwrite=args.overwrite, sweep=sweep)
     except (ConfigError, checkpoint.CheckpointError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if summary.get("complete"):
         return 0
+    for p in summary.get("points", []):
+        print(f"{p['run_dir']}: final episode return {p['last_return']:.3f}"
+              + (f"; deterministic eval {p['eval_return']}" if p.get("eval_return") else ""))
     ret = summary.get("last_return", float("nan"))  # the newest iteration that finished an episode
     print(f"final episode return {ret:.3f}" + (f"; deterministic eval {summary['eval_return']}" if summary.get("eval_return") else ""))
     return 0

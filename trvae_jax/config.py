@@ -4,7 +4,9 @@ Defaults are the paper preset (``shared/spec/algorithm.md`` §11-§12). A preset
 overrides applied on top; any field can then be overridden again (``train.py`` flags, or
 ``--set ppo.actor_lr=1e-3`` for any field by its dotted name). The env's options are the env's
 own dataclass (``TrainConfig.env``, validated by the env). Derived sizes are properties, never
-written back. Nothing in a config is ever a traced array.
+written back. A config holds Python values, with one exception: inside a sweep's compiled chunk,
+``with_values`` puts each member's traced values of the fields in ``trvae_jax.sweep.SWEEPABLE``
+in place (fields the code only ever uses in arithmetic, never in Python control flow).
 """
 
 from __future__ import annotations
@@ -212,6 +214,23 @@ def make_config(preset: str = "paper", **overrides) -> TrainConfig:
         raise ConfigError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
     cfg = _replace(TrainConfig(preset=preset), PRESETS[preset])
     return _replace(cfg, overrides)
+
+
+def with_values(cfg: TrainConfig, values: dict[str, Any]) -> TrainConfig:
+    """``cfg`` with fields replaced by dotted name (``{"repr.beta2": 1e-5}``); ``cfg`` itself if empty.
+
+    The values may be traced scalars: a sweep member's, inside the compiled chunk (``trvae_jax.sweep``).
+    """
+    if not values:
+        return cfg
+    nested: dict[str, Any] = {}
+    for name, value in values.items():
+        *path, leaf = name.split(".")
+        node = nested
+        for part in path:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return _replace(cfg, nested)
 
 
 def to_dict(cfg: TrainConfig) -> dict:

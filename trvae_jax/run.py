@@ -3,6 +3,8 @@
 ``run(cfg, run_dir, resume=False)`` writes ``config.json`` (resolved config, versions, git hash),
 ``metrics.jsonl`` (one line per iteration, namespaced keys, mean over seeds plus per-seed
 returns), optional TensorBoard events (``tb/``), resume checkpoints and the policy export, and prints one console line per chunk.
+With ``sweep=`` (``trvae_jax.sweep``) the same loop trains every grid point in one program and
+writes those files once per point, in the point's own directory; the checkpoints stay in ``run_dir``.
 """
 
 from __future__ import annotations
@@ -12,13 +14,16 @@ import math
 import os
 import subprocess
 import time
+from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from trvae_jax import __version__, parallel
 from trvae_jax import checkpoint as ckpt
 from trvae_jax import config as config_lib
+from trvae_jax import sweep as sweep_lib
 from trvae_jax.trainer import make_train, seed_keys
 
 
@@ -93,22 +98,40 @@ def _truncate_metrics(path: str, iteration: int) -> int:
     return len(lines) - len(keep)
 
 
+class _Point(NamedTuple):
+    """A run directory the program writes: the run's own, or one sweep point's."""
+
+    dir: str
+    cfg: config_lib.TrainConfig
+    """Its config (``num_seeds`` = its seeds; a point's values in place)."""
+    members: slice
+    """Its members on the program's leading (seed) axis."""
+
+
+_RUN_FILES = ("config.json", "metrics.jsonl", "checkpoints", "policy", "sweep.json")
+
+
 def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = False, quiet: bool = False,
-        overwrite: bool = False) -> dict:
+        overwrite: bool = False, sweep: sweep_lib.Sweep | None = None) -> dict:
     """Train ``cfg``; returns a summary dict (final metrics, eval returns, timings).
 
+    With ``sweep``, every point of its grid x ``cfg.num_seeds`` seeds trains in the one program,
+    and each point writes its own run directory under ``run_dir`` (``trvae_jax.sweep``).
     A run directory that already holds a run is refused unless ``resume`` (continue it from its
     newest checkpoint) or ``overwrite`` (delete it first) says what to do with it.
     """
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     t_enter = time.perf_counter()  # log.time_limit_s counts from here
     config_lib.validate(cfg)
-    parallel.check(cfg)  # before anything is written: a layout the devices cannot take is refused
-    run_dir = run_dir or default_run_dir(cfg)
+    k = cfg.num_seeds
+    point_cfgs = sweep_lib.point_configs(cfg, sweep) if sweep else [cfg]
+    prog = sweep_lib.program_config(cfg, sweep) if sweep else cfg  # one member per (point, seed)
+    config_lib.validate(prog)  # a sweep's members together: the rollout memory
+    parallel.check(prog)  # before anything is written: a layout the devices cannot take is refused
+    run_dir = run_dir or default_run_dir(cfg) + ("-sweep" if sweep else "")
     if os.path.exists(run_dir) and not os.path.isdir(run_dir):
         raise config_lib.ConfigError(f"--run-dir {run_dir} is a file, not a directory")
-    taken = os.path.isdir(run_dir) and any(
-        os.path.exists(os.path.join(run_dir, n)) for n in ("config.json", "metrics.jsonl", "checkpoints", "policy"))
+    taken = os.path.isdir(run_dir) and any(os.path.exists(os.path.join(run_dir, n)) for n in _RUN_FILES)
     if resume:
         path = ckpt.latest(run_dir)
         if path is None:
@@ -122,41 +145,56 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
         shutil.rmtree(run_dir)
         say(f"--overwrite: removed the old run in {run_dir}")
     os.makedirs(run_dir, exist_ok=True)
+    points = [_Point(run_dir if sweep is None else os.path.join(run_dir, sweep.point_name(p)), c, slice(i * k, (i + 1) * k))
+              for i, (p, c) in enumerate(zip(sweep.points if sweep else [None], point_cfgs))]
 
-    gb = config_lib.rollout_bytes(cfg) / 1e9
+    gb = config_lib.rollout_bytes(prog) / 1e9
     # Chunks are compiled once, so a run is whole chunks: the budget rounds up to them.
     planned = cfg.num_chunks * cfg.log.iters_per_chunk
     planned_note = "" if planned == cfg.num_iterations else (
         f" (run as {cfg.num_chunks} chunks of {cfg.log.iters_per_chunk}: {planned} iterations, "
         f"{planned * cfg.steps_per_iteration:,} env steps per seed)")
+    members = f"{len(points)} grid points x {k} seed(s)" if sweep else f"{k} seed(s)"
     say(f"trvae-jax {cfg.variant} on {cfg.task_name}, {cfg.agents} agents, {cfg.action.upper()}, preset {cfg.preset}, "
-        f"{cfg.num_seeds} seed(s) x {cfg.ppo.num_envs} envs x {cfg.ppo.num_steps} steps; "
+        f"{members} x {cfg.ppo.num_envs} envs x {cfg.ppo.num_steps} steps; "
         f"{cfg.num_iterations} iterations{planned_note}; rollout buffer {gb:.3f} GB; device "
         + (f"{jax.devices()[0].device_kind}" if cfg.devices == 1 else
            f"{cfg.devices} x {jax.devices()[0].device_kind} ({cfg.device_mode} parallel)"))
-    trainer = make_train(cfg)
-    runner = trainer.init_seeds(seed_keys(cfg))
+    trainer = make_train(prog)
+    # Every point trains the same seeds (common random numbers across the grid).
+    runner = trainer.init_seeds(jnp.tile(seed_keys(cfg), (len(points), 1)))
+    if sweep:
+        runner = runner.replace(hyper={n: jnp.asarray(v) for n, v in sweep_lib.member_values(sweep, k).items()})
     wall_offset = 0.0  # wall-clock seconds of the run before this process (resumed runs)
-    metrics_path = os.path.join(run_dir, "metrics.jsonl")
     if resume:
-        runner, meta = ckpt.restore(path, runner, cfg)  # refuses a checkpoint of another config
+        runner, meta = ckpt.restore(path, runner, prog)  # refuses a checkpoint of another config
+        if (meta.get("sweep") or None) != (sweep.to_dict() if sweep else None):
+            raise ckpt.CheckpointError(f"checkpoint {path} was written by "
+                                       + (f"the sweep {meta['sweep']['grid']}" if meta.get("sweep") else "a run without --grid")
+                                       + ", not by " + (f"the sweep {sweep.to_dict()['grid']}" if sweep else "a run without --grid"))
         wall_offset = float(meta.get("wall_s", 0.0))
-        dropped = _truncate_metrics(metrics_path, meta["iteration"])
+        dropped = sum(_truncate_metrics(os.path.join(p.dir, "metrics.jsonl"), meta["iteration"]) for p in points)
         say(f"resumed from {path} (iteration {meta['iteration']}, {meta['env_steps']} env steps"
             + (f"; dropped {dropped} metric rows written after it)" if dropped else ")"))
-    # Only now, after a resume was accepted: config.json describes the run in this directory.
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump({"config": config_lib.to_dict(cfg), "versions": _versions()}, f, indent=1)
+    # Only now, after a resume was accepted: config.json describes the run in each directory.
+    versions = _versions()
+    for p in points:
+        os.makedirs(p.dir, exist_ok=True)
+        with open(os.path.join(p.dir, "config.json"), "w") as f:
+            json.dump({"config": config_lib.to_dict(p.cfg), "versions": versions}, f, indent=1)
+    if sweep:
+        with open(os.path.join(run_dir, "sweep.json"), "w") as f:
+            json.dump({**sweep.to_dict(), "config": config_lib.to_dict(cfg), "versions": versions}, f, indent=1)
 
-    runner = parallel.place(runner, cfg)  # on cfg.devices devices (a checkpoint of N resumes on M)
+    runner = parallel.place(runner, prog)  # on cfg.devices devices (a checkpoint of N resumes on M)
     start_it = int(np.asarray(runner.iteration)[0])
     per_chunk = cfg.log.iters_per_chunk
     if start_it >= planned:
         say(f"{run_dir} is already complete ({start_it} of {planned} iterations): nothing to do")
         return {"compile_s": 0.0, "run_dir": run_dir, "last": {}, "last_return": float("nan"), "eval_return": None,
                 "train_s": 0.0, "iterations": start_it, "runner": runner, "complete": True}
-    board = _Board(run_dir, cfg.log.tensorboard)
-    eval_keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 10_000), cfg.num_seeds)
+    boards = [_Board(p.dir, cfg.log.tensorboard) for p in points]
+    eval_keys = jnp.tile(jax.random.split(jax.random.PRNGKey(cfg.seed + 10_000), k), (len(points), 1))
     say(f"compiling the training chunk ({per_chunk} iterations; on a CPU this takes a minute or more) ...")
     t0 = time.perf_counter()
     compiled = trainer.chunk.lower(runner).compile()
@@ -169,34 +207,40 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
     last, eval_ret = {}, None
     it = start_it
     chunk_i = 0
-    last_return = float("nan")  # the newest finite training episode return
+    last_return = float("nan")  # the newest finite training episode return (mean over all members)
+    point_returns = [float("nan")] * len(points)
     eval_s, save_s = 0.0, None  # the latest eval's and checkpoint's seconds (for log.time_limit_s)
     stopped = False
     while it < planned:
         tc = time.perf_counter()
         runner, metrics = compiled(runner)
-        runner = parallel.place(runner, cfg)
-        metrics = jax.device_get(metrics)  # [K, iters] scalars only
+        runner = parallel.place(runner, prog)
+        metrics = jax.device_get(metrics)  # [members, iters] scalars only
         dt = time.perf_counter() - tc
         chunk_times.append(dt)
         it = int(np.asarray(runner.iteration)[0])
         steps = int(np.asarray(runner.env_steps)[0])
         chunk_i += 1
-        with open(metrics_path, "a") as f:
-            for j in range(per_chunk):
-                row = {"iteration": it - per_chunk + j + 1, "env_steps": steps - (per_chunk - 1 - j) * cfg.steps_per_iteration,
-                       "wall_s": wall_offset + time.perf_counter() - wall0}
-                for k, v in metrics.items():
-                    row[f"train/{k}"] = _seed_mean(np.asarray(v)[:, j])
-                row["train/episode_return_seeds"] = [float(x) for x in np.asarray(metrics["episode_return"])[:, j]]
-                row["perf/env_steps_per_s"] = cfg.steps_per_iteration * per_chunk * cfg.num_seeds / dt
-                f.write(json.dumps(row) + "\n")
-                board.scalars(row)
-        last = {k: _seed_mean(np.asarray(v)[:, -1]) for k, v in metrics.items()}
+        sps = cfg.steps_per_iteration * per_chunk * prog.num_seeds / dt  # the whole program's
+        for pi, (p, board) in enumerate(zip(points, boards)):
+            with open(os.path.join(p.dir, "metrics.jsonl"), "a") as f:
+                for j in range(per_chunk):
+                    row = {"iteration": it - per_chunk + j + 1, "env_steps": steps - (per_chunk - 1 - j) * cfg.steps_per_iteration,
+                           "wall_s": wall_offset + time.perf_counter() - wall0}
+                    for name, v in metrics.items():
+                        row[f"train/{name}"] = _seed_mean(np.asarray(v)[p.members, j])
+                    row["train/episode_return_seeds"] = [float(x) for x in np.asarray(metrics["episode_return"])[p.members, j]]
+                    row["perf/env_steps_per_s"] = sps
+                    f.write(json.dumps(row) + "\n")
+                    board.scalars(row)
+            rets = [r for r in (_seed_mean(x) for x in np.asarray(metrics["episode_return"])[p.members].T) if math.isfinite(r)]
+            if rets:
+                point_returns[pi] = rets[-1]
+        last = {name: _seed_mean(np.asarray(v)[:, -1]) for name, v in metrics.items()}
         chunk_returns = [r for r in (_seed_mean(x) for x in np.asarray(metrics["episode_return"]).T) if math.isfinite(r)]
         if chunk_returns:
             last_return = chunk_returns[-1]
-        line = (f"it {it:5d}/{planned}  steps {steps:,}  {cfg.steps_per_iteration * per_chunk * cfg.num_seeds / dt:,.0f} sps  "
+        line = (f"it {it:5d}/{planned}  steps {steps:,}  {sps:,.0f} sps  "
                 f"return {_fmt(last_return) if math.isfinite(last_return) else 'n/a (no episode finished yet)'}  "
                 f"pi {_fmt(last['policy_loss'])}  v {_fmt(last['value_loss'])}")
         if "recon" in last:
@@ -208,29 +252,36 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
         steady = chunk_times[1:] or chunk_times
         remaining = math.ceil((planned - it) / per_chunk) * float(np.median(steady))
         say(line + f"  eta {remaining / 60:.1f} min")
+        if sweep:
+            say("  return by point: " + " | ".join(f"{os.path.basename(p.dir)} {_fmt(r)}" for p, r in zip(points, point_returns)))
 
         done = it >= planned
         if cfg.log.eval_every and (done or (it // cfg.log.eval_every) != ((it - per_chunk) // cfg.log.eval_every)):
             te = time.perf_counter()
-            ret = np.asarray(jax.device_get(trainer.evaluate(runner.train.params, eval_keys)))  # [K, episodes]
+            ret = np.asarray(jax.device_get(trainer.evaluate(runner.train.params, eval_keys)))  # [members, episodes]
             eval_ret = ret.mean(axis=1)
-            row = {"iteration": it, "env_steps": steps, "eval/return": float(ret.mean()),
-                   "eval/return_seeds": eval_ret.tolist(), "eval/seconds": time.perf_counter() - te}
-            with open(metrics_path, "a") as f:
-                f.write(json.dumps(row) + "\n")
-            board.scalars(row)
+            eval_s = time.perf_counter() - te
+            for p, board in zip(points, boards):
+                row = {"iteration": it, "env_steps": steps, "eval/return": float(ret[p.members].mean()),
+                       "eval/return_seeds": eval_ret[p.members].tolist(), "eval/seconds": eval_s}
+                with open(os.path.join(p.dir, "metrics.jsonl"), "a") as f:
+                    f.write(json.dumps(row) + "\n")
+                board.scalars(row)
             say(f"  eval: deterministic return {_fmt(float(ret.mean()))} over {trainer.eval_episodes} distinct episode(s) "
-                f"x {cfg.num_seeds} seed(s)")
-            eval_s = row["eval/seconds"]
+                f"x {prog.num_seeds} {'member' if sweep else 'seed'}(s)"
+                + ("" if not sweep else ("; by point: " + " | ".join(
+                    f"{os.path.basename(p.dir)} {_fmt(float(ret[p.members].mean()))}" for p in points))))
         # Would one more chunk (its eval and a checkpoint after it) overrun log.time_limit_s?
         out_of_time = bool(cfg.log.time_limit_s) and not done and (
             time.perf_counter() - t_enter + max(chunk_times[1:] or chunk_times) + eval_s
             + 2 * (save_s if save_s is not None else 30.0) > cfg.log.time_limit_s)
         if done or out_of_time or (cfg.log.checkpoint_every and chunk_i % cfg.log.checkpoint_every == 0):
             ts = time.perf_counter()
-            ckpt.save(run_dir, runner, cfg, extra={"wall_s": wall_offset + time.perf_counter() - wall0},
-                      keep=cfg.log.keep_checkpoints)
-            ckpt.export_policy(run_dir, runner.train.params, cfg, trainer.env.action_size)
+            ckpt.save(run_dir, runner, prog, keep=cfg.log.keep_checkpoints,
+                      extra={"wall_s": wall_offset + time.perf_counter() - wall0, **({"sweep": sweep.to_dict()} if sweep else {})})
+            for p in points:
+                params = jax.tree.map(lambda x, sl=p.members: x[sl], runner.train.params)
+                ckpt.export_policy(p.dir, params, p.cfg, trainer.env.action_size)
             save_s = time.perf_counter() - ts
         if out_of_time:
             stopped = True
@@ -238,9 +289,14 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
                 f"log.time_limit_s={cfg.log.time_limit_s:g}), checkpoint saved; continue with --resume --run-dir {run_dir}")
             break
 
-    board.close()
+    for board in boards:
+        board.close()
     summary.update(last=last, last_return=last_return, eval_return=None if eval_ret is None else eval_ret.tolist(),
                    train_s=time.perf_counter() - wall0, iterations=it, runner=runner, stopped=stopped)
+    if sweep:
+        summary["points"] = [{"run_dir": p.dir, "last_return": r,
+                              "eval_return": None if eval_ret is None else eval_ret[p.members].tolist()}
+                             for p, r in zip(points, point_returns)]
     if chunk_times and not stopped:
         say(f"done: {it} iterations in {summary['train_s']:.1f} s after {compile_s:.1f} s compile; run dir {run_dir}")
     return summary

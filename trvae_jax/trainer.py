@@ -24,7 +24,7 @@ from flax import struct
 
 import envs
 from trvae_jax import losses
-from trvae_jax.config import TrainConfig, env_config, validate
+from trvae_jax.config import TrainConfig, env_config, validate, with_values
 from trvae_jax.evaluate import distinct_episodes, episode_returns
 from trvae_jax.model import Model, make_model
 
@@ -61,6 +61,9 @@ class RunnerState:
     key: jax.Array
     iteration: jax.Array  # i32[] iterations done
     env_steps: jax.Array  # i32[] env steps done (per seed)
+    hyper: dict = struct.field(default_factory=dict)
+    """This member's traced hyperparameters, {dotted config name: f32[]} (a sweep,
+    ``trvae_jax.sweep``); {} for a run, whose values all come from the config."""
 
 
 class Trainer(NamedTuple):
@@ -140,99 +143,111 @@ def make_train(cfg: TrainConfig) -> Trainer:
         )
         return RunnerState(train, env_state, k_run, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 
-    def rollout(params, env_state, key):
-        def step(carry, k):
-            s = carry
-            obs = s.obs
-            action, logp, value = model.act(params, obs, k)
-            s2 = env.step_batch(s, action, seed_axis)
-            out = Transition(obs=_obs_batch(obs), action=action, log_prob=logp, value=value, reward=s2.reward[:, 0],
-                             done=s2.done, episode_return=jnp.where(s2.done, s2.episode.last_ret, 0.0))
-            return s2, out
+    def make_iteration(cfg_m: TrainConfig) -> Callable:
+        """One training iteration under ``cfg_m``: ``cfg`` with a sweep member's traced values
+        (``RunnerState.hyper``) in place, or ``cfg`` itself. Its model and optimiser are rebuilt
+        from ``cfg_m`` at trace time: same parameter and optimiser-state structure, traced numbers."""
+        model = make_model(cfg_m, env.action_size)
+        optimizer = make_optimizer(cfg_m, model.groups)
+        pc = cfg_m.ppo
 
-        return jax.lax.scan(step, env_state, jax.random.split(key, t))
+        def rollout(params, env_state, key):
+            def step(carry, k):
+                s = carry
+                obs = s.obs
+                action, logp, value = model.act(params, obs, k)
+                s2 = env.step_batch(s, action, seed_axis)
+                out = Transition(obs=_obs_batch(obs), action=action, log_prob=logp, value=value, reward=s2.reward[:, 0],
+                                 done=s2.done, episode_return=jnp.where(s2.done, s2.episode.last_ret, 0.0))
+                return s2, out
 
-    def update_minibatch(aux_data, train, xs):
-        """One PPO step on a minibatch, then the auxiliary task's step on the whole rollout."""
-        mb, k_loss = xs
-        if model.auxiliary is not None:
-            k_loss, k_aux = jax.random.split(k_loss)
-        vn = losses.value_norm_update(train.value_norm, mb["return"], beta=pc.value_norm_beta)
-        batch = dict(mb)
-        batch["target"] = losses.value_norm_normalize(vn, mb["return"])
-        phi_old = train.phi_old if has_encoder else None
-        grad_fn = jax.value_and_grad(model.loss, has_aux=True)
-        (_, metrics), grads = grad_fn(train.params, phi_old, batch, k_loss)
-        for g in model.groups:
-            metrics[f"grad_norm/{g}"] = optax.global_norm(grads[g])
-        updates, opt_state = optimizer.update(grads, train.opt_state, train.params)
-        params = optax.apply_updates(train.params, updates)
-        aux = train.aux
-        if model.auxiliary is not None:
-            params, aux, aux_metrics = model.auxiliary.update(params, aux, aux_data, k_aux)
-            metrics.update(aux_metrics)
-        return train.replace(params=params, opt_state=opt_state, value_norm=vn, aux=aux), metrics
+            return jax.lax.scan(step, env_state, jax.random.split(key, t))
 
-    def iteration(runner: RunnerState, _):
-        train = runner.train
-        if has_encoder:  # spec §1.1: refresh the trust-region anchor at the start of the iteration
-            train = train.replace(phi_old=train.params["encoder"])
-        key, k_roll, k_boot, k_upd, k_diag = jax.random.split(runner.key, 5)
-        env_state, traj = rollout(train.params, runner.env, k_roll)
-        last_value = model.value(train.params, env_state.obs, k_boot)
+        def update_minibatch(aux_data, train, xs):
+            """One PPO step on a minibatch, then the auxiliary task's step on the whole rollout."""
+            mb, k_loss = xs
+            if model.auxiliary is not None:
+                k_loss, k_aux = jax.random.split(k_loss)
+            vn = losses.value_norm_update(train.value_norm, mb["return"], beta=pc.value_norm_beta)
+            batch = dict(mb)
+            batch["target"] = losses.value_norm_normalize(vn, mb["return"])
+            phi_old = train.phi_old if has_encoder else None
+            grad_fn = jax.value_and_grad(model.loss, has_aux=True)
+            (_, metrics), grads = grad_fn(train.params, phi_old, batch, k_loss)
+            for g in model.groups:
+                metrics[f"grad_norm/{g}"] = optax.global_norm(grads[g])
+            updates, opt_state = optimizer.update(grads, train.opt_state, train.params)
+            params = optax.apply_updates(train.params, updates)
+            aux = train.aux
+            if model.auxiliary is not None:
+                params, aux, aux_metrics = model.auxiliary.update(params, aux, aux_data, k_aux)
+                metrics.update(aux_metrics)
+            return train.replace(params=params, opt_state=opt_state, value_norm=vn, aux=aux), metrics
 
-        vn = train.value_norm
-        values = losses.value_norm_denormalize(vn, traj.value)  # [T, E] (MAT: [T, E, N])
-        boot = losses.value_norm_denormalize(vn, last_value)
-        reward, done = traj.reward, traj.done
-        if values.ndim == 3:  # a value per agent (MAT): each agent's GAE on the team reward
-            reward, done = (jnp.broadcast_to(x[..., None], values.shape) for x in (reward, done))
-        adv, returns = losses.gae(reward, values, done, boot, gamma=pc.gamma, lam=pc.gae_lambda)
-        adv_n = (adv - adv.mean()) / (adv.std() + 1e-5)
+        def iteration(runner: RunnerState, _):
+            train = runner.train
+            if has_encoder:  # spec §1.1: refresh the trust-region anchor at the start of the iteration
+                train = train.replace(phi_old=train.params["encoder"])
+            key, k_roll, k_boot, k_upd, k_diag = jax.random.split(runner.key, 5)
+            env_state, traj = rollout(train.params, runner.env, k_roll)
+            last_value = model.value(train.params, env_state.obs, k_boot)
 
-        flat = lambda x: x.reshape((t * e,) + x.shape[2:])  # noqa: E731  [T, E, ...] -> [T*E, ...]
-        data = jax.tree.map(flat, dict(traj.obs))  # the minibatch fields model.loss reads
-        data.update(action=flat(traj.action), log_prob=flat(traj.log_prob), value=flat(traj.value),
-                    advantage=flat(adv_n))
-        data["return"] = flat(returns)
+            vn = train.value_norm
+            values = losses.value_norm_denormalize(vn, traj.value)  # [T, E] (MAT: [T, E, N])
+            boot = losses.value_norm_denormalize(vn, last_value)
+            reward, done = traj.reward, traj.done
+            if values.ndim == 3:  # a value per agent (MAT): each agent's GAE on the team reward
+                reward, done = (jnp.broadcast_to(x[..., None], values.shape) for x in (reward, done))
+            adv, returns = losses.gae(reward, values, done, boot, gamma=pc.gamma, lam=pc.gae_lambda)
+            adv_n = (adv - adv.mean()) / (adv.std() + 1e-5)
 
-        perm_keys, loss_keys = update_keys(k_upd, pc.ppo_epoch, pc.num_mini_batch)
-        aux_data = None if model.auxiliary is None else {"pixels": traj.obs["pixels"], "action": traj.action,
-                                                        "done": traj.done}
+            flat = lambda x: x.reshape((t * e,) + x.shape[2:])  # noqa: E731  [T, E, ...] -> [T*E, ...]
+            data = jax.tree.map(flat, dict(traj.obs))  # the minibatch fields model.loss reads
+            data.update(action=flat(traj.action), log_prob=flat(traj.log_prob), value=flat(traj.value),
+                        advantage=flat(adv_n))
+            data["return"] = flat(returns)
 
-        def epoch(train, xs):
-            k_perm, k_losses = xs
-            perm = jax.random.permutation(k_perm, t * e)
-            mbs = jax.tree.map(lambda x: x[perm].reshape((pc.num_mini_batch, m_pairs) + x.shape[1:]), data)
-            return jax.lax.scan(functools.partial(update_minibatch, aux_data), train, (mbs, k_losses))
+            perm_keys, loss_keys = update_keys(k_upd, pc.ppo_epoch, pc.num_mini_batch)
+            aux_data = None if model.auxiliary is None else {"pixels": traj.obs["pixels"], "action": traj.action,
+                                                            "done": traj.done}
 
-        train, metrics = jax.lax.scan(epoch, train, (perm_keys, loss_keys))
-        metrics = jax.tree.map(jnp.mean, metrics)
-        if model.posterior is not None:  # spec §9: KL(q_new || q_old) over all rollout images
-            px = traj.obs["pixels"].reshape((pc.num_mini_batch, -1) + traj.obs["pixels"].shape[-3:])
+            def epoch(train, xs):
+                k_perm, k_losses = xs
+                perm = jax.random.permutation(k_perm, t * e)
+                mbs = jax.tree.map(lambda x: x[perm].reshape((pc.num_mini_batch, m_pairs) + x.shape[1:]), data)
+                return jax.lax.scan(functools.partial(update_minibatch, aux_data), train, (mbs, k_losses))
 
-            def drift(images):
-                mu, ls = model.posterior(train.params["encoder"], images)
-                mu_o, ls_o = model.posterior(train.phi_old, images)
-                return jnp.mean(losses.gaussian_kl(mu, ls, mu_o, ls_o))
+            train, metrics = jax.lax.scan(epoch, train, (perm_keys, loss_keys))
+            metrics = jax.tree.map(jnp.mean, metrics)
+            if model.posterior is not None:  # spec §9: KL(q_new || q_old) over all rollout images
+                px = traj.obs["pixels"].reshape((pc.num_mini_batch, -1) + traj.obs["pixels"].shape[-3:])
 
-            metrics["posterior_drift"] = jnp.mean(jax.lax.map(drift, px))
-        if model.encoder_terms is not None:  # after the update: phi has moved from phi_old
-            k_pick, k_loss = jax.random.split(k_diag)
-            pick = jax.random.permutation(k_pick, t * e)[:diag_pairs]
-            sub = jax.tree.map(lambda x: x[pick], data)
-            sub["target"] = losses.value_norm_normalize(train.value_norm, sub["return"])
-            metrics.update(encoder_gradients(model, train.params, train.phi_old, sub, k_loss))
-        n_done = jnp.sum(traj.done)
-        metrics["episode_return"] = jnp.where(n_done > 0, jnp.sum(traj.episode_return) / jnp.maximum(n_done, 1), jnp.nan)
-        metrics["episodes"] = n_done.astype(jnp.float32)
-        metrics["reward_mean"] = jnp.mean(traj.reward)
-        metrics["value_norm_mean"], metrics["value_norm_var"] = losses.value_norm_stats(train.value_norm)
-        metrics["advantage_raw_std"] = adv.std()
-        runner = RunnerState(train, env_state, key, runner.iteration + 1, runner.env_steps + t * e)
-        return runner, metrics
+                def drift(images):
+                    mu, ls = model.posterior(train.params["encoder"], images)
+                    mu_o, ls_o = model.posterior(train.phi_old, images)
+                    return jnp.mean(losses.gaussian_kl(mu, ls, mu_o, ls_o))
+
+                metrics["posterior_drift"] = jnp.mean(jax.lax.map(drift, px))
+            if model.encoder_terms is not None:  # after the update: phi has moved from phi_old
+                k_pick, k_loss = jax.random.split(k_diag)
+                pick = jax.random.permutation(k_pick, t * e)[:diag_pairs]
+                sub = jax.tree.map(lambda x: x[pick], data)
+                sub["target"] = losses.value_norm_normalize(train.value_norm, sub["return"])
+                metrics.update(encoder_gradients(model, train.params, train.phi_old, sub, k_loss))
+            n_done = jnp.sum(traj.done)
+            metrics["episode_return"] = jnp.where(n_done > 0, jnp.sum(traj.episode_return) / jnp.maximum(n_done, 1), jnp.nan)
+            metrics["episodes"] = n_done.astype(jnp.float32)
+            metrics["reward_mean"] = jnp.mean(traj.reward)
+            metrics["value_norm_mean"], metrics["value_norm_var"] = losses.value_norm_stats(train.value_norm)
+            metrics["advantage_raw_std"] = adv.std()
+            runner = runner.replace(train=train, env=env_state, key=key, iteration=runner.iteration + 1,
+                                    env_steps=runner.env_steps + t * e)
+            return runner, metrics
+
+        return iteration
 
     def chunk_one(runner):
+        iteration = make_iteration(with_values(cfg, runner.hyper))
         return jax.lax.scan(iteration, runner, None, length=cfg.log.iters_per_chunk)
 
     eval_env = make_env(cfg, auto_reset=False)
