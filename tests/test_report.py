@@ -42,3 +42,25 @@ def test_table_row_against_the_paper(tmp_path):
     assert "| 2 |" in row and "-35.50 ± 11.50" in row and "-375.00 ± 125.00" in row  # seeds -24, -47; -250, -500
     paper_mean, paper_std = report.PAPER["flock-PID-n4"]["truestate"]
     assert f"{(-35.5 - paper_mean) / paper_std:+.1f} train, {(-375.0 - paper_mean) / paper_std:+.1f} eval" in row
+
+
+def test_table1_layout_picks_the_reproduction_setting_and_says_what_is_missing(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    carry = report.summarize_run(str(_fake_run(tmp_path / "a")))  # seeds: train -24, -47 (last 10 %)
+    fresh = report.summarize_run(str(_fake_run(tmp_path / "b", env={"reset_controller": True})))
+    for s in fresh:  # another setting's numbers, and a run stopped at half its budget
+        s.update(final_train_return=s["final_train_return"] / 2, budget=200_000, complete=False)
+    table = report.render_table1(carry + fresh).splitlines()
+    assert table[0].startswith("| cell | | MAPPO (TrueState) | MAPPO (pixels) |")
+    ours = [line for line in table if line.startswith("| flock-PID-n4 | ours |")][0].split(" | ")
+    assert ours[2] == "-17.8 ± 5.8 (2, 0.1M of 0.2M steps)"  # the fresh-controller run, not the carry-over one
+    assert ours[3:] == ["not run"] * 5 + ["not run |"]
+    paper = table[table.index([line for line in table if line.startswith("| flock-PID-n4 | ours |")][0]) + 1]
+    assert "| -22.90 ± 0.96 |" in paper and "| -13.70 |" in paper and "not transcribed" in paper
+    assert len([line for line in table if "| ours |" in line]) == 6  # all six cells, run or not
+    dyn = [line for line in table if line.startswith("| flock-DYN-n4 | ours |")][0]
+    assert dyn.count("not run") == 7
+    # without the fresh-controller run, the paper-preset one fills the entry
+    only = [line for line in report.render_table1(carry).splitlines() if line.startswith("| flock-PID-n4 | ours |")][0]
+    assert "| -35.5 ± 11.5 (2) |" in only

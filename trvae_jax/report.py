@@ -175,6 +175,43 @@ def render(summaries: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+# Table 1's layout: its six cells (N = 4) and its methods, each as (column title, our variant).
+TABLE1_CELLS = tuple(f"{t}-{a}-n4" for t in ("flock", "leader_follower") for a in ("PID", "DYN", "RPM"))
+TABLE1_METHODS = (("MAPPO (TrueState)", "truestate"), ("MAPPO (pixels)", "pixels"), ("AE", "ae"),
+                  ("beta-VAE", "vae"), ("MA-TRVAE", "trvae"), ("MAPPO + MA2CL", "ma2cl"), ("MAT", "mat"))
+FRESH = "env.reset_controller=True"  # fresh PID controllers: the setting that reproduces Table 1 (docs/results.md)
+
+
+def _entry(ss: list[dict]) -> str:
+    tr = [s["final_train_return"] for s in ss if s["final_train_return"] is not None and math.isfinite(s["final_train_return"])]
+    if not tr:
+        return "n/a"
+    txt = f"{np.mean(tr):.1f} ± {np.std(tr):.1f}" if len(tr) > 1 else f"{tr[0]:.1f}"
+    steps = min(s["env_steps"] for s in ss)
+    part = "" if all(s["complete"] for s in ss) else f", {steps / 1e6:.3g}M of {ss[0]['budget'] / 1e6:.3g}M steps"
+    return f"{txt} ({len(tr)}{part})"
+
+
+def render_table1(summaries: list[dict]) -> str:
+    """Markdown in Table 1's layout: a row of ours and a row of the paper's per cell, a column per
+    method; ours is the training-episode return (last 10 %, seed mean ± std, seeds in brackets)
+    of the paper-preset run, with fresh controllers in the PID cells; "not run" where none exists."""
+    head = "| cell | | " + " | ".join(t for t, _ in TABLE1_METHODS) + " |"
+    lines = [head, "| --- | --- | " + " | ".join("---:" for _ in TABLE1_METHODS) + " |"]
+    for cell in TABLE1_CELLS:
+        ours, paper = [], []
+        for _, variant in TABLE1_METHODS:
+            want = [f"{variant}[{FRESH}]", variant] if "-PID-" in cell else [variant]
+            ss = next(([s for s in summaries if s["cell"] == cell and s["method"] == m] for m in want
+                       if any(s["cell"] == cell and s["method"] == m for s in summaries)), [])
+            ours.append(_entry(ss) if ss else "not run")
+            p = PAPER.get(cell, {}).get(variant)
+            paper.append("not transcribed" if p is None else (f"{p[0]:.2f} ± {p[1]:.2f}" if p[1] else f"{p[0]:.2f}"))
+        lines.append(f"| {cell} | ours | " + " | ".join(ours) + " |")
+        lines.append("| | paper | " + " | ".join(paper) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def plot_cells(summaries: list[dict], out_dir: str) -> list[str]:
     """Fig. 5-style return vs env steps per cell (seed mean, band = std), one PNG per cell."""
     import matplotlib
@@ -227,7 +264,8 @@ def main(argv=None) -> int:
     if not summaries:
         print(f"error: no summaries in {args.results}", file=sys.stderr)
         return 2
-    table = render(summaries)
+    table = (render_table1(summaries) + "\nEvery (cell, method) with its evaluation reading, commits and cards:\n\n"
+             + render(summaries))
     text = open(args.out).read() if os.path.exists(args.out) else f"# Results\n\n{BEGIN}\n{END}\n"
     if BEGIN not in text or END not in text:
         print(f"error: {args.out} has no {BEGIN} ... {END} block to rewrite", file=sys.stderr)
