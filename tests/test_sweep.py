@@ -69,6 +69,10 @@ def test_points_are_validated_and_unused_fields_refused():
         assert len(sweep_lib.point_configs(_cfg(variant=variant), sweep_lib.parse_grid([f"{name}=1e-3,1e-2"]))) == 2
 
 
+# Slow: both end-to-end sweep tests pass alone (88 s and 92 s on the 2-core CPU), but in one full-suite
+# run of 2026-12-17 the first sat past 7 minutes after 160 other tests (cause not found; the suite
+# was stopped). Out of the fast suite until that is understood: run with -m slow.
+@pytest.mark.slow
 def test_a_point_among_members_trains_as_its_own_run():
     """Two learning rates x 2 seeds in one program: each point's members give the metrics and
     parameters of that point's config trained alone (float reassociation aside), and the two
@@ -93,6 +97,7 @@ def test_a_point_among_members_trains_as_its_own_run():
     assert max(moved) > 2e-3  # lr 5e-4 and 3e-3 (same seed, 4 Adam steps) ended in different actors
 
 
+@pytest.mark.slow
 def test_sweep_run_dirs_read_as_runs_and_resume_continues_the_sweep(tmp_path):
     d = str(tmp_path / "sweep")
     s = sweep_lib.parse_grid(["ppo.ent_coef=0,0.05"])
