@@ -56,6 +56,8 @@ def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
                     help="spread the one program over N local devices (default 1; trvae_jax/parallel.py)")
     ap.add_argument("--device-mode", choices=("data", "members"), default=None,
                     help="data: each seed's envs split over the devices (default); members: the seeds split")
+    ap.add_argument("--precision", choices=("fp32", "bf16"), default=None,
+                    help="bf16: the image networks compute in bfloat16 (params, optimiser, losses float32); default fp32")
     ap.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                     help="log.time_limit_s: stop cleanly with a checkpoint before this many seconds; --resume continues")
     ap.add_argument("--run-dir", default=None, help="default: runs/<task>-<agents>a-<variant>-<time>")
@@ -104,6 +106,8 @@ def main(argv=None) -> int:
             ap.error(f"--devices takes a number or 'all', got {args.devices!r}")
     if args.device_mode is not None:
         over["device_mode"] = args.device_mode
+    if args.precision is not None:
+        over["precision"] = args.precision
     try:
         cfg = make_config(args.preset, **merge(over, parse_sets(args.sets)))
         from trvae_jax.run import run

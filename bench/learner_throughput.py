@@ -5,6 +5,7 @@ its gradient and the grouped optimiser update, at the paper's minibatch of 1000 
 x N agents (4000 images for N = 4); 20 steps are scanned inside one compiled call.
 
     python bench/learner_throughput.py --variants trvae,pixels --pairs 1000,4096
+    python bench/learner_throughput.py --variants trvae,pixels --precision fp32,bf16   # an A/B in one process
 """
 
 from __future__ import annotations
@@ -26,8 +27,8 @@ from trvae_jax.model import make_model  # noqa: E402
 from trvae_jax.trainer import make_optimizer  # noqa: E402
 
 
-def bench(variant, pairs, n, steps=20, repeats=3):
-    cfg = config.make_config("paper", variant=variant, agents=n)
+def bench(variant, pairs, n, steps=20, repeats=3, precision="fp32"):
+    cfg = config.make_config("paper", variant=variant, agents=n, precision=precision)
     model = make_model(cfg, 3)
     opt = make_optimizer(cfg, model.groups)
     params = model.init(jax.random.PRNGKey(0), n)
@@ -68,15 +69,17 @@ def main(argv=None):
     ap.add_argument("--variants", default="trvae,pixels")
     ap.add_argument("--pairs", default="1000")
     ap.add_argument("--agents", type=int, default=4)
+    ap.add_argument("--precision", default="fp32", help="comma-separated: fp32, bf16 (TrainConfig.precision)")
     args = ap.parse_args(argv)
     dev = jax.devices()[0]
     print(f"# device: {dev.platform} {dev.device_kind}, jax {jax.__version__}, N={args.agents}", flush=True)
-    print("| variant | images per step | images/s | ms per step | compile s |")
-    print("| --- | ---: | ---: | ---: | ---: |", flush=True)
+    print("| variant | precision | images per step | images/s | ms per step | compile s |")
+    print("| --- | --- | ---: | ---: | ---: | ---: |", flush=True)
     for v in args.variants.split(","):
         for p in map(int, args.pairs.split(",")):
-            comp, ips, ms = bench(v, p, args.agents)
-            print(f"| {v} | {p * args.agents} | {ips:,.0f} | {ms:.1f} | {comp:.1f} |", flush=True)
+            for prec in args.precision.split(","):
+                comp, ips, ms = bench(v, p, args.agents, precision=prec)
+                print(f"| {v} | {prec} | {p * args.agents} | {ips:,.0f} | {ms:.1f} | {comp:.1f} |", flush=True)
 
 
 if __name__ == "__main__":

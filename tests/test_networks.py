@@ -107,3 +107,57 @@ def test_subpixel_conv_transpose_equals_flax_conv_transpose(k, s, c_in, f, hw):
         for j in range(hw[1]):
             y[:, s * i:s * i + k, s * j:s * j + k] += np.einsum("nc,hwfc->nhwf", xn[:, i, j], w)
     np.testing.assert_allclose(np.asarray(got), y, rtol=1e-5, atol=1e-5)
+
+
+def _conv_input_dtypes(fn, *args):
+    """The operand dtypes of every convolution and matmul in ``fn``'s jaxpr (nested jaxprs included)."""
+    seen = []
+
+    def walk(jaxpr):
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name in ("conv_general_dilated", "dot_general"):
+                seen.append((eqn.primitive.name, tuple(str(v.aval.dtype) for v in eqn.invars)))
+            for p in eqn.params.values():  # pjit / custom_jvp bodies
+                if hasattr(p, "jaxpr"):
+                    walk(p.jaxpr if hasattr(p.jaxpr, "eqns") else p.jaxpr.jaxpr)
+
+    walk(jax.make_jaxpr(fn)(*args).jaxpr)
+    return seen
+
+
+def test_bf16_image_networks_compute_in_bf16_with_float32_params_and_outputs():
+    """precision='bf16': the convs and the trunk's matmuls take bfloat16 operands, the parameters
+    and every output stay float32, and the outputs agree with the float32 networks on the same
+    parameters to bfloat16's resolution (8 bits of mantissa, a few layers deep)."""
+    img = jax.random.randint(KEY, (8, 48, 64, 4), 0, 256).astype(jnp.uint8)
+    z = jax.random.normal(KEY, (8, 64))
+    enc32, enc16 = nets.NatureEncoder("vae"), nets.NatureEncoder("vae", dtype=jnp.bfloat16)
+    dec32, dec16 = nets.NatureDecoder(), nets.NatureDecoder(dtype=jnp.bfloat16)
+    pe, pd = enc16.init(KEY, img), dec16.init(KEY, z)
+    assert {str(x.dtype) for x in jax.tree.leaves((pe, pd))} == {"float32"}
+    (mu32, ls32), (mu16, ls16) = enc32.apply(pe, img), enc16.apply(pe, img)
+    r32, r16 = dec32.apply(pd, z), dec16.apply(pd, z)
+    for x in (mu16, ls16, r16):
+        assert x.dtype == jnp.float32
+    np.testing.assert_allclose(mu16, mu32, atol=0.05 * float(jnp.abs(mu32).max()))
+    np.testing.assert_allclose(ls16, ls32, atol=0.05)
+    np.testing.assert_allclose(r16, r32, atol=0.05 * float(jnp.abs(r32).max()))
+    assert float(jnp.abs(mu16 - mu32).max()) > 0  # the bf16 path is not the fp32 one
+    convs16 = [d for name, d in _conv_input_dtypes(lambda p: enc16.apply(p, img), pe) if name == "conv_general_dilated"]
+    convs32 = [d for name, d in _conv_input_dtypes(lambda p: enc32.apply(p, img), pe) if name == "conv_general_dilated"]
+    assert len(convs16) == 3 and all(d == ("bfloat16", "bfloat16") for d in convs16)
+    assert all(d == ("float32", "float32") for d in convs32)
+    deconvs = [d for name, d in _conv_input_dtypes(lambda p: dec16.apply(p, z), pd) if name == "conv_general_dilated"]
+    assert len(deconvs) == 3 and all(d == ("bfloat16", "bfloat16") for d in deconvs)
+    grads = jax.grad(lambda p: enc16.apply(p, img)[0].sum())(pe)
+    assert {str(x.dtype) for x in jax.tree.leaves(grads)} == {"float32"}
+
+
+def test_bf16_pixel_nets_keep_float32_outputs():
+    img = jax.random.randint(KEY, (2, 48, 64, 4), 0, 256).astype(jnp.uint8)
+    actor32, actor16 = nets.PixelActor(4), nets.PixelActor(4, dtype=jnp.bfloat16)
+    p = actor16.init(KEY, img)
+    (m16, s16), (m32, s32) = actor16.apply(p, img), actor32.apply(p, img)
+    assert m16.dtype == jnp.float32 and s16.dtype == jnp.float32
+    np.testing.assert_allclose(m16, m32, atol=2e-3)
+    np.testing.assert_array_equal(s16, s32)  # the std is a parameter, not a network output

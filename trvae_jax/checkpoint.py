@@ -117,7 +117,12 @@ def restore(path: str, template, cfg: config_lib.TrainConfig):
             meta = json.load(f)
     except (OSError, json.JSONDecodeError) as e:
         raise CheckpointError(f"checkpoint metadata {meta_path} is unreadable: {e}") from None
-    diff = _flat_diff(meta.get("config", {}), config_lib.to_dict(cfg))
+    written = meta.get("config", {})
+    try:  # fields added since the checkpoint was written read as their defaults
+        written = config_lib.to_dict(config_lib.from_dict(written))
+    except (TypeError, ValueError):  # a field this code does not know: the diff names it
+        pass
+    diff = _flat_diff(written, config_lib.to_dict(cfg))
     if diff:
         raise CheckpointError(f"checkpoint {path} was written by a different config:\n  " + "\n  ".join(diff))
     leaves, treedef = jax.tree.flatten(template)

@@ -141,6 +141,10 @@ class TrainConfig:
     """'data' (each seed's envs split over the devices) or 'members' (the seeds split)."""
     memory_budget_gb: float = 0.0
     """Refuse rollout buffers larger than this (0 = 60 % of the device's memory)."""
+    precision: str = "fp32"
+    """'fp32', or 'bf16': the image networks' convolutions and large matmuls compute in bfloat16
+    (``networks``: parameters, optimiser state, outputs and losses stay float32). The default stays
+    fp32 until the reproduction runs show bf16's curves within seed noise (issue 15)."""
 
     @property
     def task_name(self) -> str:
@@ -161,6 +165,13 @@ class TrainConfig:
     @property
     def num_chunks(self) -> int:
         return -(-self.num_iterations // self.log.iters_per_chunk)
+
+    @property
+    def compute_dtype(self):
+        """The image networks' compute dtype for ``precision`` (None: float32, as the parameters)."""
+        import jax.numpy as jnp
+
+        return jnp.bfloat16 if self.precision == "bf16" else None
 
     @property
     def pixels(self) -> bool:
@@ -430,6 +441,8 @@ def validate(cfg: TrainConfig) -> None:
             f"ppo.num_envs * ppo.num_steps = {cfg.ppo.batch_pairs} (env, time) pairs do not divide into "
             f"ppo.num_mini_batch = {cfg.ppo.num_mini_batch} minibatches"
         )
+    if cfg.precision not in ("fp32", "bf16"):
+        raise ConfigError(f"precision must be 'fp32' or 'bf16', got {cfg.precision!r}")
     if cfg.repr.rl_latent not in ("sample", "mean"):
         raise ConfigError(f"repr.rl_latent must be 'sample' or 'mean', got {cfg.repr.rl_latent!r}")
     if cfg.repr.recon_target not in ("sac_ae_5bit", "unit"):

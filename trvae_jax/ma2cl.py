@@ -140,7 +140,7 @@ class Auxiliary(NamedTuple):
 def make(cfg: TrainConfig, action_dim: int, num_updates: int) -> Auxiliary:
     """MA2CL's task for the pixel-MAPPO actor in ``params["actor"]`` (its CNN: ``encoder``)."""
     mc, pc = cfg.ma2cl, cfg.ppo
-    cnn = networks.NatureEncoder(head="pixel")
+    cnn = networks.NatureEncoder(head="pixel", dtype=cfg.compute_dtype)
     d = networks.PixelHead.features  # the pixel head's width (MA2CL's n_embd)
     predictor = Predictor(mc.hidden)
     target_projector = Projector(mc.hidden, d)

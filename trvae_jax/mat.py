@@ -21,6 +21,7 @@ Spec: ``docs/baselines.md`` (from MA2CL's ``algorithms/ma_transformer.py``, its
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -96,9 +97,11 @@ class MAT(nn.Module):
     embed: int = 64
     blocks: int = 1
     heads: int = 1
+    dtype: Any = None
+    """Compute dtype of the image CNN (``TrainConfig.compute_dtype``)."""
 
     def setup(self):
-        self.cnn = networks.NatureEncoder(head="pixel")
+        self.cnn = networks.NatureEncoder(head="pixel", dtype=self.dtype)
         self.enc_blocks = [EncodeBlock(self.heads) for _ in range(self.blocks)]
         self.dec_blocks = [DecodeBlock(self.heads) for _ in range(self.blocks)]
         self.action_embed = networks._dense(self.embed, networks.RELU_GAIN)
@@ -151,7 +154,7 @@ def make(cfg: TrainConfig, action_dim: int):
     from trvae_jax.model import C, H, Model, W
 
     pc = cfg.ppo
-    net = MAT(action_dim)
+    net = MAT(action_dim, dtype=cfg.compute_dtype)
     n_agents = cfg.agents
 
     def init(key, num_agents=n_agents):

@@ -142,7 +142,8 @@ def make_truestate(cfg: TrainConfig, action_dim: int) -> Model:
 
 @register("pixels", observation="rgbd", doc="pixel MAPPO: actor CNN on its own frame, critic CNN on all (spec §3.6)")
 def make_pixels(cfg: TrainConfig, action_dim: int) -> Model:
-    actor, critic_net = networks.PixelActor(action_dim), networks.PixelCritic()
+    dt = cfg.compute_dtype
+    actor, critic_net = networks.PixelActor(action_dim, dtype=dt), networks.PixelCritic(dtype=dt)
 
     def init(key, num_agents=cfg.agents):
         ka, kc = jax.random.split(key)
@@ -186,8 +187,8 @@ def make_latent(cfg: TrainConfig, action_dim: int, *, head: str, trust_region: b
     the KL to the previous encoder enters the loss (TRVAE), else it is only reported (VAE).
     """
     rc, pc = cfg.repr, cfg.ppo
-    encoder = networks.NatureEncoder(head, rc.latent_dim, rc.log_sigma_min, rc.log_sigma_max)
-    decoder = networks.NatureDecoder()
+    encoder = networks.NatureEncoder(head, rc.latent_dim, rc.log_sigma_min, rc.log_sigma_max, dtype=cfg.compute_dtype)
+    decoder = networks.NatureDecoder(dtype=cfg.compute_dtype)
     actor, critic_net = networks.Actor(action_dim), networks.Critic()
     d = rc.latent_dim
 

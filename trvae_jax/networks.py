@@ -5,11 +5,17 @@
 * ``NatureDecoder``: its mirror with PyTorch ConvTranspose semantics (``transpose_kernel=True``).
 * ``MLPBase`` (on-policy, layer_N = 2), ``Actor`` / ``Critic`` heads, the state-independent
   Gaussian std, and the pixel-MAPPO actor and critic.
+
+The image networks take ``dtype``, the dtype their convolutions and large matmuls compute in
+(``TrainConfig.precision``): None computes in float32 as the parameters are; ``jnp.bfloat16``
+casts inputs and parameters to bfloat16 for those layers only. Parameters stay float32 (so the
+optimiser state does), and every output (latents, the posterior, the reconstruction, the pixel
+features after their LayerNorm) is float32, so the losses are computed in float32.
 """
 
 from __future__ import annotations
 
-from typing import Callable, Literal
+from typing import Any, Callable, Literal
 
 import flax.linen as nn
 import jax
@@ -28,24 +34,26 @@ def _orth(gain: float):
     return nn.initializers.orthogonal(scale=gain)
 
 
-def _dense(features: int, gain: float = RELU_GAIN, name: str | None = None) -> nn.Dense:
-    return nn.Dense(features, kernel_init=_orth(gain), bias_init=nn.initializers.zeros, name=name)
+def _dense(features: int, gain: float = RELU_GAIN, name: str | None = None, dtype: Any = None) -> nn.Dense:
+    return nn.Dense(features, kernel_init=_orth(gain), bias_init=nn.initializers.zeros, name=name, dtype=dtype)
 
 
-def _conv(features: int, kernel: int, stride: int, name: str) -> nn.Conv:
+def _conv(features: int, kernel: int, stride: int, name: str, dtype: Any = None) -> nn.Conv:
     return nn.Conv(features, (kernel, kernel), (stride, stride), padding="VALID",
-                   kernel_init=_orth(RELU_GAIN), bias_init=nn.initializers.zeros, name=name)
+                   kernel_init=_orth(RELU_GAIN), bias_init=nn.initializers.zeros, name=name, dtype=dtype)
 
 
 class NatureTrunk(nn.Module):
     """Conv 8x8/4 (32), 4x4/2 (64), 3x3/1 (64), ReLU, VALID; [B, 48, 64, C] -> [B, 512]."""
 
+    dtype: Any = None
+
     @nn.compact
     def __call__(self, obs: Array) -> Array:
-        x = obs.astype(jnp.float32) / 255.0 if obs.dtype == jnp.uint8 else obs
-        x = nn.relu(_conv(32, 8, 4, "conv1")(x))
-        x = nn.relu(_conv(64, 4, 2, "conv2")(x))
-        x = nn.relu(_conv(64, 3, 1, "conv3")(x))
+        x = obs.astype(self.dtype or jnp.float32) / 255.0 if obs.dtype == jnp.uint8 else obs
+        x = nn.relu(_conv(32, 8, 4, "conv1", self.dtype)(x))
+        x = nn.relu(_conv(64, 4, 2, "conv2", self.dtype)(x))
+        x = nn.relu(_conv(64, 3, 1, "conv3", self.dtype)(x))
         return x.reshape(x.shape[:-3] + (-1,))
 
 
@@ -53,10 +61,12 @@ class PixelHead(nn.Module):
     """Dense 512 -> 64, ReLU, LayerNorm: the MA2CL CNNLayer output ``h``."""
 
     features: int = 64
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        return nn.LayerNorm(epsilon=1e-5, name="ln")(nn.relu(_dense(self.features, name="fc")(x)))
+        h = nn.relu(_dense(self.features, name="fc", dtype=self.dtype)(x)).astype(jnp.float32)
+        return nn.LayerNorm(epsilon=1e-5, name="ln")(h)
 
 
 class NatureEncoder(nn.Module):
@@ -66,10 +76,11 @@ class NatureEncoder(nn.Module):
     latent_dim: int = 64
     log_sigma_min: float = -10.0
     log_sigma_max: float = 2.0
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, obs: Array):
-        h = PixelHead(name="pixel_head")(NatureTrunk(name="trunk")(obs))
+        h = PixelHead(dtype=self.dtype, name="pixel_head")(NatureTrunk(dtype=self.dtype, name="trunk")(obs))
         if self.head == "pixel":
             return h
         if self.head == "ae":
@@ -96,6 +107,9 @@ class ConvTranspose(nn.Module):
     stride: int
     kernel_init: Callable = nn.initializers.lecun_normal()
     bias_init: Callable = nn.initializers.zeros
+    dtype: Any = None
+    """Compute dtype of the convolution (None: as the input and the float32 kernel); the bias is
+    added in float32."""
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
@@ -103,6 +117,8 @@ class ConvTranspose(nn.Module):
         c_in = x.shape[-1]
         w = self.param("kernel", self.kernel_init, (k, k, f, c_in))
         b = self.param("bias", self.bias_init, (f,))
+        if self.dtype is not None:
+            x, w = x.astype(self.dtype), w.astype(self.dtype)
         batch, (h, wd) = x.shape[:-3], x.shape[-3:-1]
         x = x.reshape((-1, h, wd, c_in))
         out_h, out_w = (h - 1) * s + k, (wd - 1) * s + k
@@ -129,17 +145,19 @@ class NatureDecoder(nn.Module):
     """Mirror of the trunk: Dense d -> 512, ConvT 3x3/1 (64), 5x5/2 (32), 8x8/4 (C), linear out."""
 
     channels: int = 4
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, z: Array) -> Array:
-        x = nn.relu(_dense(512, name="fc")(z)).reshape(z.shape[:-1] + (2, 4, 64))
+        x = nn.relu(_dense(512, name="fc", dtype=self.dtype)(z)).reshape(z.shape[:-1] + (2, 4, 64))
 
         def deconv(f, k, s, gain, name):
-            return ConvTranspose(f, k, s, kernel_init=_orth(gain), bias_init=nn.initializers.zeros, name=name)
+            return ConvTranspose(f, k, s, kernel_init=_orth(gain), bias_init=nn.initializers.zeros, name=name,
+                                 dtype=self.dtype)
 
         x = nn.relu(deconv(64, 3, 1, RELU_GAIN, "deconv1")(x))
         x = nn.relu(deconv(32, 5, 2, RELU_GAIN, "deconv2")(x))
-        return deconv(self.channels, 8, 4, 1.0, "deconv3")(x)
+        return deconv(self.channels, 8, 4, 1.0, "deconv3")(x).astype(jnp.float32)
 
 
 class MLPBase(nn.Module):
@@ -194,19 +212,22 @@ class PixelActor(nn.Module):
 
     action_dim: int
     std_param: Literal["sigmoid", "exp"] = "sigmoid"
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, obs: Array) -> tuple[Array, Array]:
-        h = NatureEncoder(head="pixel", name="encoder")(obs)
+        h = NatureEncoder(head="pixel", dtype=self.dtype, name="encoder")(obs)
         return _dense(self.action_dim, 0.01, name="mean")(h), GaussianStd(self.action_dim, self.std_param, name="std")()
 
 
 class PixelCritic(nn.Module):
     """Pixel-MAPPO critic: its own trunk on all agents' frames stacked on channels [.., 48, 64, 4N]."""
 
+    dtype: Any = None
+
     @nn.compact
     def __call__(self, stacked: Array) -> Array:
-        return _dense(1, 1.0, name="value")(NatureEncoder(head="pixel", name="encoder")(stacked))[..., 0]
+        return _dense(1, 1.0, name="value")(NatureEncoder(head="pixel", dtype=self.dtype, name="encoder")(stacked))[..., 0]
 
 
 def param_count(params) -> int:
