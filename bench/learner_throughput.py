@@ -6,6 +6,11 @@ x N agents (4000 images for N = 4); 20 steps are scanned inside one compiled cal
 
     python bench/learner_throughput.py --variants trvae,pixels --pairs 1000,4096
     python bench/learner_throughput.py --variants trvae,pixels --precision fp32,bf16   # an A/B in one process
+    python bench/learner_throughput.py --variants trvae --seeds 1,5   # K seeds' steps vmapped, as --num-seeds runs them
+
+With ``--seeds K`` the step is ``vmap``-ed over K independent parameter sets and minibatches (the
+trainer's seed axis), and images/s counts all K: per-image cost against K = 1 says what batching
+seeds buys in the learner (a vmapped conv over K kernels becomes one grouped convolution).
 """
 
 from __future__ import annotations
@@ -27,41 +32,50 @@ from trvae_jax.model import make_model  # noqa: E402
 from trvae_jax.trainer import make_optimizer  # noqa: E402
 
 
-def bench(variant, pairs, n, steps=20, repeats=3, precision="fp32"):
+def bench(variant, pairs, n, steps=20, repeats=3, precision="fp32", seeds=1):
     cfg = config.make_config("paper", variant=variant, agents=n, precision=precision)
     model = make_model(cfg, 3)
     opt = make_optimizer(cfg, model.groups)
-    params = model.init(jax.random.PRNGKey(0), n)
-    phi_old = params.get("encoder")
+    params = jax.vmap(lambda k: model.init(k, n))(jax.random.split(jax.random.PRNGKey(0), seeds))
     rng = np.random.default_rng(0)
-    batch = dict(pixels=jnp.asarray(rng.integers(0, 256, (pairs, n, 48, 64, 4), dtype=np.uint8)),
-                 action=jnp.zeros((pairs, n, 3)), log_prob=jnp.zeros((pairs, n)) - 2.0, value=jnp.zeros((pairs,)),
-                 target=jnp.asarray(rng.normal(size=(pairs,)), jnp.float32), advantage=jnp.asarray(rng.normal(size=(pairs,)), jnp.float32))
+    batch = dict(pixels=jnp.asarray(rng.integers(0, 256, (seeds, pairs, n, 48, 64, 4), dtype=np.uint8)),
+                 action=jnp.zeros((seeds, pairs, n, 3)), log_prob=jnp.zeros((seeds, pairs, n)) - 2.0,
+                 value=jnp.zeros((seeds, pairs)), target=jnp.asarray(rng.normal(size=(seeds, pairs)), jnp.float32),
+                 advantage=jnp.asarray(rng.normal(size=(seeds, pairs)), jnp.float32))
+    if seeds == 1:  # as the trainer runs one seed: no vmap at all
+        params, batch = jax.tree.map(lambda x: x[0], (params, batch))
+    phi_old = params.get("encoder")
+
+    def one_step(p, o, b, phi, k):
+        (_, m), g = jax.value_and_grad(model.loss, has_aux=True)(p, phi, b, k)
+        u, o = opt.update(g, o, p)
+        return optax.apply_updates(p, u), o, m["total_loss"]
+
+    step_all = one_step if seeds == 1 else jax.vmap(one_step, in_axes=(0, 0, 0, 0, None))
 
     def run(params, opt_state, key):
         def step(carry, k):
-            p, o = carry
-            (_, m), g = jax.value_and_grad(model.loss, has_aux=True)(p, phi_old, batch, k)
-            u, o = opt.update(g, o, p)
-            return (optax.apply_updates(p, u), o), m["total_loss"]
+            p, o, loss = step_all(*carry, batch, phi_old, k)
+            return (p, o), loss
 
         return jax.lax.scan(step, (params, opt_state), jax.random.split(key, steps))
 
+    init_opt = opt.init if seeds == 1 else jax.vmap(opt.init)
     f = jax.jit(run)
     t0 = time.perf_counter()
-    c = f.lower(params, opt.init(params), jax.random.PRNGKey(1)).compile()
+    c = f.lower(params, init_opt(params), jax.random.PRNGKey(1)).compile()
     comp = time.perf_counter() - t0
-    out = c(params, opt.init(params), jax.random.PRNGKey(1))
+    out = c(params, init_opt(params), jax.random.PRNGKey(1))
     jax.block_until_ready(out)
     ts = []
     for r in range(repeats):
         t0 = time.perf_counter()
-        out = c(params, opt.init(params), jax.random.PRNGKey(2 + r))
+        out = c(params, init_opt(params), jax.random.PRNGKey(2 + r))
         jax.block_until_ready(out)
         ts.append(time.perf_counter() - t0)
     dt = sorted(ts)[len(ts) // 2]
     assert np.isfinite(np.asarray(out[1])).all()
-    return comp, pairs * n * steps / dt, 1e3 * dt / steps
+    return comp, seeds * pairs * n * steps / dt, 1e3 * dt / steps
 
 
 def main(argv=None):
@@ -70,16 +84,18 @@ def main(argv=None):
     ap.add_argument("--pairs", default="1000")
     ap.add_argument("--agents", type=int, default=4)
     ap.add_argument("--precision", default="fp32", help="comma-separated: fp32, bf16 (TrainConfig.precision)")
+    ap.add_argument("--seeds", default="1", help="comma-separated K: K seeds' steps vmapped in one program")
     args = ap.parse_args(argv)
     dev = jax.devices()[0]
     print(f"# device: {dev.platform} {dev.device_kind}, jax {jax.__version__}, N={args.agents}", flush=True)
-    print("| variant | precision | images per step | images/s | ms per step | compile s |")
-    print("| --- | --- | ---: | ---: | ---: | ---: |", flush=True)
+    print("| variant | precision | seeds | images per step and seed | images/s, all seeds | ms per step | compile s |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |", flush=True)
     for v in args.variants.split(","):
         for p in map(int, args.pairs.split(",")):
             for prec in args.precision.split(","):
-                comp, ips, ms = bench(v, p, args.agents, precision=prec)
-                print(f"| {v} | {prec} | {p * args.agents} | {ips:,.0f} | {ms:.1f} | {comp:.1f} |", flush=True)
+                for k in map(int, args.seeds.split(",")):
+                    comp, ips, ms = bench(v, p, args.agents, precision=prec, seeds=k)
+                    print(f"| {v} | {prec} | {k} | {p * args.agents} | {ips:,.0f} | {ms:.1f} | {comp:.1f} |", flush=True)
 
 
 if __name__ == "__main__":
