@@ -16,11 +16,19 @@ def _verify(directory, *extra):
 
 
 def test_verify_public_fixtures_float32(fixtures_dir):
-    r = _verify(fixtures_dir)
-    print(r.stdout[-6000:], r.stderr[-3000:])
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert " 0 failed" in r.stdout
-    assert "FAIL" not in r.stdout
+    """Every fixture file, in two processes at once (a regex and its complement, so together they
+    cover every file): the checks are compile-bound and single-threaded, and CI has two cores."""
+    group = r"closed_loop_(pid|dyn)"
+    procs = [subprocess.Popen([sys.executable, "-m", "envs.maqc.verify", str(fixtures_dir), "--only", only], cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for only in (group, rf"^(?!{group})")]
+    outs = [p.communicate(timeout=3000) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        print(out[-6000:], err[-3000:])
+        assert p.returncode == 0, out + err
+        assert " 0 failed" in out and "FAIL" not in out
+    rows = sum(int(out.rsplit(" passed,", 1)[0].rsplit("\n", 1)[-1]) for out, _ in outs)
+    assert rows > 100  # both halves ran their checks
 
 
 @pytest.mark.slow
@@ -39,6 +47,7 @@ def test_verify_fails_on_corrupted_fixture(fixtures_dir, tmp_path):
     assert "FAIL" in r.stdout and "pid_cases (200 calls): rpm" in r.stdout
 
 
+@pytest.mark.slow
 def test_verify_takes_sizes_from_the_files(fixtures_dir, tmp_path):
     """Other swarm sizes and case counts: a rewards file for N=5 made by an independent NumPy
     transcription of the code's rewards, and a 2-case cut of the single-drone physics."""

@@ -133,107 +133,125 @@ def _drone_state(pos, quat, vel, ang_vel, quat_prev, last_rpm, rpy_rates=None):
     )
 
 
+def _physics_fns(mode: str, backend: str, n: int, mjx_scene):
+    """(rollout, single) for one physics mode: ``rollout(s0, rpms)`` -> (states [T, ...], per-drone
+    contact flags [T, A] with MJX contacts), and ``single(states, rpms)``, one physics step from
+    each of a batch of states. ``mjx_scene``: (model, data0, drone geoms), or None (no MJX)."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs.maqc import dynamics
+    from envs.maqc.constants import DRONE as c
+
+    model, data0, geom_drone = mjx_scene or (None, None, None)
+
+    def step(s, rpm, data):
+        if mode == "DYN":
+            return dynamics.dyn_step(s, rpm, c), data
+        if backend == "jax":
+            return dynamics.pyb_step(s, rpm, c, mode), data
+        data, s = dynamics.pyb_step_mjx(model, data, s, rpm, c, mode)
+        return s, data
+
+    def with_data(s):
+        if model is None:
+            return None
+        qpos, qvel = dynamics.drones_to_qpos_qvel(s, data0.qpos, data0.qvel)
+        return data0.replace(qpos=qpos, qvel=qvel)
+
+    @jax.jit
+    def rollout(s, rpms):
+        def body(carry, rpm):
+            s, data = carry
+            s, data = step(s, rpm, data)
+            hit = jnp.zeros((n,), bool) if data is None else dynamics.contact_flags(data, geom_drone, n)
+            return (s, data), (s, hit)
+
+        return jax.lax.scan(body, (s, with_data(s)), rpms)[1]
+
+    @jax.jit
+    def single(s, rpm):
+        return step(s, rpm, with_data(s))[0]
+
+    return rollout, jax.vmap(single)
+
+
+def _open_loop_errors(out, f, mode: str, ci: int, t_end: int) -> dict:
+    """Max errors of an open-loop rollout ``out`` against case ``ci`` before ``t_end``."""
+    sl = slice(0, t_end)
+    ang_key = "DYN_rpy_rates" if mode == "DYN" else f"{mode}_ang_vel"
+    return {
+        "pos": _max_abs(out.pos[sl], f[f"{mode}_pos"][ci, sl]),
+        "vel": _max_abs(out.vel[sl], f[f"{mode}_vel"][ci, sl]),
+        "quat": _quat_err(out.quat[sl], f[f"{mode}_quat"][ci, sl]),
+        "ang": _max_abs((out.rpy_rates if mode == "DYN" else out.ang_vel)[sl], f[ang_key][ci, sl]),
+    }
+
+
+def _one_step_error(single, f, mode: str, ci: int, t_end: int) -> float:
+    """Teacher forcing: one physics step from every recorded state of case ``ci`` (all t at once:
+    a fixed shape, one compile), relative error where t < ``t_end``."""
+    import jax
+    import jax.numpy as jnp
+
+    rpm = f["rpm"][ci]
+    t = np.arange(1, rpm.shape[0])
+    q = f[f"{mode}_quat"][ci]
+    qprev = np.where((t - 2 >= 0)[:, None, None], q[np.maximum(t - 2, 0)], f["quat0"][ci][None])
+    s = _drone_state(f[f"{mode}_pos"][ci, t - 1], q[t - 1], f[f"{mode}_vel"][ci, t - 1],
+                     f[f"{mode}_ang_vel"][ci, t - 1], qprev, rpm[t - 1])
+    with jax.default_matmul_precision("highest"):
+        nxt = single(s, jnp.asarray(rpm[t], s.pos.dtype))
+    k = t_end - 1
+    return max(_rel_err(np.asarray(nxt.pos)[:k], f[f"{mode}_pos"][ci, 1:t_end]),
+               _rel_err(np.asarray(nxt.vel)[:k], f[f"{mode}_vel"][ci, 1:t_end]),
+               _rel_err(np.asarray(nxt.ang_vel)[:k], f[f"{mode}_ang_vel"][ci, 1:t_end]))
+
+
 def check_physics(path: str, x64: bool, backend: str) -> list[Row]:
     """Open-loop rollouts and one-step checks for every physics mode in the file."""
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
 
-    from envs.maqc import dynamics, scene
+    from envs.maqc import scene
     from envs.maqc.constants import DRONE as c
 
     f = np.load(path)
     name = os.path.basename(path)
     n_cases, n_steps, n = f["rpm"].shape[:3]
     modes = [str(m) for m in f["modes"]]
-    model = data0 = None
+    mjx_scene = None
     if backend == "mjx":
         jac = "sparse" if jax.default_backend() == "cpu" else "dense"
         mj, info = scene.build_model(n, c, landmarks=False, jacobian=jac)
         model = mjx.put_model(mj, impl="jax")
-        data0 = mjx.make_data(model, impl="jax")
-        geom_drone = jnp.asarray(info.geom_drone)
-
-    def one(mode):
-        def step(s, rpm, data):
-            if mode == "DYN":
-                return dynamics.dyn_step(s, rpm, c), data
-            if backend == "jax":
-                return dynamics.pyb_step(s, rpm, c, mode), data
-            data, s = dynamics.pyb_step_mjx(model, data, s, rpm, c, mode)
-            return s, data
-
-        def with_data(s):
-            if model is None:
-                return None
-            qpos, qvel = dynamics.drones_to_qpos_qvel(s, data0.qpos, data0.qvel)
-            return data0.replace(qpos=qpos, qvel=qvel)
-
-        @jax.jit
-        def rollout(s, rpms):
-            """States [T, ...] and, with MJX contacts, the per-drone contact flags [T, A]."""
-
-            def body(carry, rpm):
-                s, data = carry
-                s, data = step(s, rpm, data)
-                hit = jnp.zeros((n,), bool) if data is None else dynamics.contact_flags(data, geom_drone, n)
-                return (s, data), (s, hit)
-
-            return jax.lax.scan(body, (s, with_data(s)), rpms)[1]
-
-        @jax.jit
-        def single(s, rpm):
-            return step(s, rpm, with_data(s))[0]
-
-        return rollout, jax.vmap(single)
+        mjx_scene = (model, mjx.make_data(model, impl="jax"), jnp.asarray(info.geom_drone))
 
     rows = []
     contact_diffs = []  # first MJX contact step minus the reference's, PYB cases that touch
     for mode in modes:
-        rollout, single = one(mode)
-        errs = {"pos": 0.0, "vel": 0.0, "ang": 0.0, "quat": 0.0}
+        rollout, single = _physics_fns(mode, backend, n, mjx_scene)
+        errs = dict.fromkeys(("pos", "vel", "ang", "quat"), 0.0)
         one_step = 0.0
         compared = 0
         for ci in range(n_cases):
-            rpm = f["rpm"][ci]
             s0 = _drone_state(
                 f["pos0"][ci], f["quat0"][ci], f["vel0"][ci], f["ang_vel0_world"][ci],
                 f["quat0"][ci], np.zeros((n, 4)),
                 f["rpy_rates0"][ci] if mode == "DYN" else None,
             )
             with jax.default_matmul_precision("highest"):
-                out, hit = rollout(s0, jnp.asarray(rpm, s0.pos.dtype))
-            if mode == "PYB" and model is not None and f["PYB_contact"][ci].any():
+                out, hit = rollout(s0, jnp.asarray(f["rpm"][ci], s0.pos.dtype))
+            if mode == "PYB" and mjx_scene is not None and f["PYB_contact"][ci].any():
                 contact_diffs.append(_first(np.asarray(hit), n_steps) - _first(f["PYB_contact"][ci], n_steps))
             stop_flags = f["DYN_ill_conditioned"][ci] if mode == "DYN" else f[f"{mode}_contact"][ci]
             t_end = _first(stop_flags, n_steps)
             compared += t_end
-            sl = slice(0, t_end)
-            errs["pos"] = max(errs["pos"], _max_abs(out.pos[sl], f[f"{mode}_pos"][ci, sl]))
-            errs["vel"] = max(errs["vel"], _max_abs(out.vel[sl], f[f"{mode}_vel"][ci, sl]))
-            errs["quat"] = max(errs["quat"], _quat_err(out.quat[sl], f[f"{mode}_quat"][ci, sl]))
-            ang_key = "DYN_rpy_rates" if mode == "DYN" else f"{mode}_ang_vel"
-            ours_ang = out.rpy_rates if mode == "DYN" else out.ang_vel
-            errs["ang"] = max(errs["ang"], _max_abs(ours_ang[sl], f[ang_key][ci, sl]))
-            # One physics step from each recorded state (teacher forcing), PYB modes.
+            case = _open_loop_errors(out, f, mode, ci, t_end)
+            errs = {k: max(v, case[k]) for k, v in errs.items()}
             if mode != "DYN" and t_end > 2:
-                # all t at once (a fixed shape, one compile), judged where t < t_end
-                t = np.arange(1, n_steps)
-                q = f[f"{mode}_quat"][ci]
-                qprev = np.where((t - 2 >= 0)[:, None, None], q[np.maximum(t - 2, 0)], f["quat0"][ci][None])
-                s = _drone_state(
-                    f[f"{mode}_pos"][ci, t - 1], q[t - 1], f[f"{mode}_vel"][ci, t - 1],
-                    f[f"{mode}_ang_vel"][ci, t - 1], qprev, rpm[t - 1],
-                )
-                with jax.default_matmul_precision("highest"):
-                    nxt = single(s, jnp.asarray(rpm[t], s.pos.dtype))
-                k = t_end - 1
-                one_step = max(
-                    one_step,
-                    _rel_err(np.asarray(nxt.pos)[:k], f[f"{mode}_pos"][ci, 1:t_end]),
-                    _rel_err(np.asarray(nxt.vel)[:k], f[f"{mode}_vel"][ci, 1:t_end]),
-                    _rel_err(np.asarray(nxt.ang_vel)[:k], f[f"{mode}_ang_vel"][ci, 1:t_end]),
-                )
+                one_step = max(one_step, _one_step_error(single, f, mode, ci, t_end))
         tag = f"{name} {mode} open loop ({n_cases} cases, {compared} steps until contact)"
         lin = _tol(x64, 1e-9, 1e-4)
         rows += [
@@ -343,105 +361,140 @@ def check_rewards(path: str, x64: bool) -> list[Row]:
     return rows
 
 
-def check_closed_loop(path: str, x64: bool, backend: str) -> list[Row]:
-    """Teacher-forced control steps through the real env step, KIN obs, rewards, done, episode 2."""
+def _closed_loop_fns(task: str, n: int, layer: str, backend: str):
+    """(env, vmapped jitted step, jitted step, jitted action layer state, action -> rpm)."""
+    import jax
+
+    import envs
+
+    env = envs.make(task, n, layer, backend=backend, obs="kin")
+    return (env, jax.jit(jax.vmap(env.step)), jax.jit(env.step),
+            jax.jit(lambda s, a, e=env: e.action_to_rpm(s, a)[1]))
+
+
+def _teacher_forced(f, ci: int, fns, t_end: int, layer: str, errs: dict) -> tuple[int, int]:
+    """Every recorded control step of case ``ci`` from its recorded state, all at once (one
+    compile per task), judged before ``t_end`` (the first contact). Updates ``errs`` (max errors);
+    returns (done-flag mismatches, drone-steps with |omega| > 0.1)."""
     import jax
     import jax.numpy as jnp
 
-    import envs
     from envs.maqc import control, dynamics
 
+    env, vstep, _, to_rpm = fns
+    n_steps = f["actions"].shape[1]
+    dt = jnp.asarray(1.0).dtype
+    t = np.arange(n_steps)
+    lag = np.where((t >= 1)[:, None, None], f["lag_quat"][ci][np.maximum(t - 1, 0)], f["quat"][ci, t])
+    ctrl9 = np.where((t >= 1)[:, None, None], f["ctrl_state"][ci][np.maximum(t - 1, 0)], 0.0)
+    last_rpm = np.where((t >= 1)[:, None, None], f["rpm"][ci][np.maximum(t - 1, 0)], 0.0)
+    drones = _drone_state(f["pos"][ci, t], f["quat"][ci, t], f["vel"][ci, t], f["ang_vel"][ci, t], lag, last_rpm)
+    base = env.reset(jax.random.PRNGKey(0))
+    states = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_steps,) + x.shape), base)
+    ctrl = control.PIDState(*(jnp.asarray(ctrl9[..., 3 * i:3 * i + 3], dt) for i in range(3)))
+    data = states.data
+    if data is not None:
+        qpos, qvel = jax.vmap(dynamics.drones_to_qpos_qvel)(drones, data.qpos, data.qvel)
+        data = data.replace(qpos=qpos, qvel=qvel)
+    states = states.replace(drones=drones, ctrl=ctrl, data=data, step=jnp.asarray(t, jnp.int32))
+    acts = jnp.asarray(f["actions"][ci, t], dt)
+    with jax.default_matmul_precision("highest"):
+        rpm = np.asarray(jax.vmap(to_rpm)(states, acts))[:t_end]
+        nxt = jax.tree.map(np.asarray, vstep(states, acts))
+    done_mis = int(np.sum(nxt.done != f["done"][ci]))
+    if not t_end:
+        return done_mis, 0
+
+    def cut(x):
+        return x[:t_end]
+
+    sl = t[:t_end] + 1
+    errs["pos"] = max(errs["pos"], _max_abs(cut(nxt.drones.pos), f["pos"][ci, sl]))
+    errs["vel"] = max(errs["vel"], _max_abs(cut(nxt.drones.vel), f["vel"][ci, sl]))
+    errs["ang"] = max(errs["ang"], _max_abs(cut(nxt.drones.ang_vel), f["ang_vel"][ci, sl]))
+    errs["quat"] = max(errs["quat"], _quat_err(cut(nxt.drones.quat), f["quat"][ci, sl]))
+    errs["rpm"] = max(errs["rpm"], _max_abs(rpm, f["rpm"][ci, :t_end]))
+    obs, ref = cut(nxt.obs.state), f["obs_kin"][ci, sl]
+    errs["obs"] = max(errs["obs"], _max_abs(obs[..., :9], ref[..., :9]))
+    # omega/|omega| is ill-conditioned near hover (|omega| ~ 1e-6): judge it where
+    # |omega| > 0.1 rad/s, so a 1e-5 rad/s error moves it by at most 1e-4.
+    w = np.linalg.norm(f["ang_vel"][ci, sl], axis=-1) > 0.1
+    errs["obs_w"] = max(errs["obs_w"], _max_abs(obs[..., 9:][w], ref[..., 9:][w]))
+    errs["rew"] = max(errs["rew"], _rel_err(cut(nxt.agent_reward), f["reward"][ci, :t_end]),
+                      _rel_err(cut(nxt.reward)[:, 0], f["reward_sum"][ci, :t_end]))
+    if layer == "PID":
+        c9 = np.concatenate([nxt.ctrl.last_rpy, nxt.ctrl.integral_pos_e, nxt.ctrl.integral_rpy_e], -1)
+        errs["ctrl"] = max(errs["ctrl"], _max_abs(cut(c9), f["ctrl_state"][ci, :t_end]))
+    return done_mis, int(w.sum())
+
+
+def _free_running(f, ci: int, fns, t_end: int) -> float:
+    """Max position error of the recorded actions played from reset through the env's own step
+    (DYN/RPM: PID closed loop is chaotic), until the first contact."""
+    import jax
+    import jax.numpy as jnp
+
+    env, _, step, _ = fns
+    dt = jnp.asarray(1.0).dtype
+    s = env.reset(jax.random.PRNGKey(0))
+    pos = []
+    for k in range(t_end):
+        s = step(s, jnp.asarray(f["actions"][ci, k], dt))
+        pos.append(np.asarray(s.drones.pos))
+    return _max_abs(np.stack(pos), f["pos"][ci, 1:t_end + 1]) if pos else 0.0
+
+
+def _episode2(f, ci: int, fns, layer: str, fresh_ctrl: bool) -> tuple[float, float]:
+    """Episode 2 after a reset, 5 recorded steps: (max rpm error, max position error). The
+    original's reset keeps episode 1's PID state; ``fresh_ctrl`` starts from new controllers."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs.maqc import control
+
+    env, _, step, to_rpm = fns
+    dt = jnp.asarray(1.0).dtype
+    s = env.reset(jax.random.PRNGKey(0))
+    if layer == "PID" and not fresh_ctrl:
+        c9 = f["ctrl_state"][ci, -1]  # [A, 9] after episode 1
+        s = s.replace(ctrl=control.PIDState(*(jnp.asarray(c9[:, 3 * i:3 * i + 3], dt) for i in range(3))))
+    rpms, poss = [], []
+    for k in range(f["ep2_actions"].shape[1]):
+        a = jnp.asarray(f["ep2_actions"][ci, k], dt)
+        rpms.append(np.asarray(to_rpm(s, a)))
+        s = step(s, a)
+        poss.append(np.asarray(s.drones.pos))
+    suffix = "_fresh_ctrl" if fresh_ctrl else ""
+    return _max_abs(rpms, f[f"ep2_rpm{suffix}"][ci]), _max_abs(poss, f[f"ep2_pos{suffix}"][ci])
+
+
+def check_closed_loop(path: str, x64: bool, backend: str) -> list[Row]:
+    """Teacher-forced control steps through the real env step, KIN obs, rewards, done, episode 2."""
     f = np.load(path)
     name = os.path.basename(path)
     layer = re.fullmatch(r"closed_loop_(\w+)\.npz", name).group(1).upper()
     n_cases, n_steps, n = f["actions"].shape[:3]
-    dt = jnp.asarray(1.0).dtype
     st_tol, rpm_tol = _tol(x64, 1e-10, 1e-5), _tol(x64, 1e-6, 0.5)
-    errs = {"pos": 0.0, "vel": 0.0, "quat": 0.0, "ang": 0.0, "rpm": 0.0, "ctrl": 0.0, "obs": 0.0, "rew": 0.0, "free": 0.0, "obs_w": 0.0}
-    n_w = 0
-    done_mis = 0
-    ep2_rpm = ep2_pos = ep2_fresh = ep2_fresh_pos = 0.0
-    forced = 0
-    free_steps = 0
-    envs_by_task = {}
+    errs = dict.fromkeys(("pos", "vel", "quat", "ang", "rpm", "ctrl", "obs", "rew", "free", "obs_w"), 0.0)
+    ep2 = dict.fromkeys(("rpm", "pos", "fresh_rpm", "fresh_pos"), 0.0)
+    n_w = done_mis = forced = free_steps = 0
+    fns_by_task = {}
     for ci in range(n_cases):
         task = str(f["task"][ci])
-        if task not in envs_by_task:
-            env = envs.make(task, n, layer, backend=backend, obs="kin")
-            envs_by_task[task] = (env, jax.jit(jax.vmap(env.step)), jax.jit(env.step),
-                                  jax.jit(lambda s, a, e=env: e.action_to_rpm(s, a)[1]))
-        env, vstep, step, to_rpm = envs_by_task[task]
-        contact = f["contact"][ci]
-        t_end = _first(contact, n_steps)  # steps 0..t_end-1 are contact-free
-        # Every recorded step at once (one compile per task); judged where t < t_end.
-        t = np.arange(n_steps)
-        lag = np.where((t >= 1)[:, None, None], f["lag_quat"][ci][np.maximum(t - 1, 0)], f["quat"][ci, t])
-        ctrl9 = np.where((t >= 1)[:, None, None], f["ctrl_state"][ci][np.maximum(t - 1, 0)], 0.0)
-        last_rpm = np.where((t >= 1)[:, None, None], f["rpm"][ci][np.maximum(t - 1, 0)], 0.0)
-        drones = _drone_state(f["pos"][ci, t], f["quat"][ci, t], f["vel"][ci, t], f["ang_vel"][ci, t], lag, last_rpm)
-        base = env.reset(jax.random.PRNGKey(0))
-        states = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_steps,) + x.shape), base)
-        ctrl = control.PIDState(*(jnp.asarray(ctrl9[..., 3 * i:3 * i + 3], dt) for i in range(3)))
-        data = states.data
-        if data is not None:
-            qpos, qvel = jax.vmap(dynamics.drones_to_qpos_qvel)(drones, data.qpos, data.qvel)
-            data = data.replace(qpos=qpos, qvel=qvel)
-        states = states.replace(drones=drones, ctrl=ctrl, data=data, step=jnp.asarray(t, jnp.int32))
-        acts = jnp.asarray(f["actions"][ci, t], dt)
-        with jax.default_matmul_precision("highest"):
-            rpm = np.asarray(jax.vmap(to_rpm)(states, acts))[:t_end]
-            nxt = jax.tree.map(np.asarray, vstep(states, acts))
-        done_mis += int(np.sum(nxt.done != f["done"][ci]))
-        cut = lambda x: x[:t_end]  # noqa: E731
-        forced += t_end
-        sl = t[:t_end] + 1
-        if t_end:
-            errs["pos"] = max(errs["pos"], _max_abs(cut(nxt.drones.pos), f["pos"][ci, sl]))
-            errs["vel"] = max(errs["vel"], _max_abs(cut(nxt.drones.vel), f["vel"][ci, sl]))
-            errs["ang"] = max(errs["ang"], _max_abs(cut(nxt.drones.ang_vel), f["ang_vel"][ci, sl]))
-            errs["quat"] = max(errs["quat"], _quat_err(cut(nxt.drones.quat), f["quat"][ci, sl]))
-            errs["rpm"] = max(errs["rpm"], _max_abs(rpm, f["rpm"][ci, :t_end]))
-            obs, ref = cut(nxt.obs.state), f["obs_kin"][ci, sl]
-            errs["obs"] = max(errs["obs"], _max_abs(obs[..., :9], ref[..., :9]))
-            # omega/|omega| is ill-conditioned near hover (|omega| ~ 1e-6): judge it where
-            # |omega| > 0.1 rad/s, so a 1e-5 rad/s error moves it by at most 1e-4.
-            w = np.linalg.norm(f["ang_vel"][ci, sl], axis=-1) > 0.1
-            errs["obs_w"] = max(errs["obs_w"], _max_abs(obs[..., 9:][w], ref[..., 9:][w]))
-            n_w += int(w.sum())
-            errs["rew"] = max(errs["rew"], _rel_err(cut(nxt.agent_reward), f["reward"][ci, :t_end]),
-                              _rel_err(cut(nxt.reward)[:, 0], f["reward_sum"][ci, :t_end]))
-            if layer == "PID":
-                c9 = np.concatenate([nxt.ctrl.last_rpy, nxt.ctrl.integral_pos_e, nxt.ctrl.integral_rpy_e], -1)
-                errs["ctrl"] = max(errs["ctrl"], _max_abs(cut(c9), f["ctrl_state"][ci, :t_end]))
-        # Free-running from reset (DYN/RPM only; PID is chaotic), until the first contact.
+        if task not in fns_by_task:
+            fns_by_task[task] = _closed_loop_fns(task, n, layer, backend)
+        fns = fns_by_task[task]
+        t_end = _first(f["contact"][ci], n_steps)  # steps 0..t_end-1 are contact-free
+        mis, w = _teacher_forced(f, ci, fns, t_end, layer, errs)
+        done_mis, n_w, forced = done_mis + mis, n_w + w, forced + t_end
         if layer != "PID":
-            s = env.reset(jax.random.PRNGKey(0))
-            pos = []
-            for k in range(t_end):
-                s = step(s, jnp.asarray(f["actions"][ci, k], dt))
-                pos.append(np.asarray(s.drones.pos))
-            if pos:
-                errs["free"] = max(errs["free"], _max_abs(np.stack(pos), f["pos"][ci, 1:t_end + 1]))
-                free_steps += t_end
-        # Episode 2: reset keeps the controllers of episode 1 (the original's quirk), then 5 steps.
+            errs["free"] = max(errs["free"], _free_running(f, ci, fns, t_end))
+            free_steps += t_end
         if "ep2_actions" in f.files:
-            for fresh_ctrl in (False, True):
-                s = env.reset(jax.random.PRNGKey(0))
-                if layer == "PID" and not fresh_ctrl:
-                    c9 = f["ctrl_state"][ci, -1]  # [A, 9] after episode 1
-                    s = s.replace(ctrl=control.PIDState(*(jnp.asarray(c9[:, 3 * i:3 * i + 3], dt) for i in range(3))))
-                rpms, poss = [], []
-                for k in range(f["ep2_actions"].shape[1]):
-                    a = jnp.asarray(f["ep2_actions"][ci, k], dt)
-                    rpms.append(np.asarray(to_rpm(s, a)))
-                    s = step(s, a)
-                    poss.append(np.asarray(s.drones.pos))
-                if fresh_ctrl:
-                    ep2_fresh = max(ep2_fresh, _max_abs(rpms, f["ep2_rpm_fresh_ctrl"][ci]))
-                    ep2_fresh_pos = max(ep2_fresh_pos, _max_abs(poss, f["ep2_pos_fresh_ctrl"][ci]))
-                else:
-                    ep2_rpm = max(ep2_rpm, _max_abs(rpms, f["ep2_rpm"][ci]))
-                    ep2_pos = max(ep2_pos, _max_abs(poss, f["ep2_pos"][ci]))
+            for fresh in (False, True):
+                r, q = _episode2(f, ci, fns, layer, fresh)
+                key = "fresh_" if fresh else ""
+                ep2[key + "rpm"], ep2[key + "pos"] = max(ep2[key + "rpm"], r), max(ep2[key + "pos"], q)
     tag = f"{name} teacher-forced ({forced} control steps until contact)"
     rows = [
         Row(f"{tag}: pos", errs["pos"], st_tol),
@@ -459,10 +512,10 @@ def check_closed_loop(path: str, x64: bool, backend: str) -> list[Row]:
     else:
         rows.append(Row(f"{name} free-running from reset ({free_steps} steps until contact): pos", errs["free"], _tol(x64, 1e-9, 1e-4)))
     if "ep2_actions" in f.files:
-        rows.append(Row(f"{name} episode 2, controllers carried over: rpm [RPM]", ep2_rpm, rpm_tol))
-        rows.append(Row(f"{name} episode 2, controllers carried over: pos", ep2_pos, _tol(x64, 1e-9, 1e-4)))
-        rows.append(Row(f"{name} episode 2, fresh controllers: rpm [RPM]", ep2_fresh, rpm_tol))
-        rows.append(Row(f"{name} episode 2, fresh controllers: pos", ep2_fresh_pos, _tol(x64, 1e-9, 1e-4)))
+        rows.append(Row(f"{name} episode 2, controllers carried over: rpm [RPM]", ep2["rpm"], rpm_tol))
+        rows.append(Row(f"{name} episode 2, controllers carried over: pos", ep2["pos"], _tol(x64, 1e-9, 1e-4)))
+        rows.append(Row(f"{name} episode 2, fresh controllers: rpm [RPM]", ep2["fresh_rpm"], rpm_tol))
+        rows.append(Row(f"{name} episode 2, fresh controllers: pos", ep2["fresh_pos"], _tol(x64, 1e-9, 1e-4)))
     return rows
 
 
