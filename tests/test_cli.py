@@ -112,7 +112,8 @@ def test_evaluate_writes_eval_json_and_a_video(smoke_run):
     assert np.abs(png - decoded[120].astype(int)).mean() < 6.0
 
 
-@pytest.mark.parametrize("variant", [pytest.param("ma2cl", marks=pytest.mark.slow), "mat"])
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", ["ma2cl", "mat"])
 def test_cpu_smoke_baselines(tmp_path, variant):
     """The two baselines train through train.py at smoke size (2 agents), with
     their own metrics in the run dir, and their policy export acts."""

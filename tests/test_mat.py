@@ -107,3 +107,20 @@ def test_mat_loss_is_the_per_dimension_clipped_surrogate():
     surr0 = np.minimum(r0 * np.asarray(adv), (1 + eps) * np.asarray(adv))
     want = -np.mean(surr0 + 2 * np.asarray(adv))
     assert float(m2["policy_loss"]) == pytest.approx(want, rel=1e-4)
+
+
+def test_policy_export_of_mat_acts_like_the_model(tmp_path):
+    """A MAT export (the transformer holds its values, so there is no 'critic' group) loads, and
+    ``load_policy``'s deterministic actions are the model's own."""
+    from envs.core import Observation
+    from trvae_jax import checkpoint
+
+    cfg, model, params = _model(2)
+    params = _scrambled(params)
+    checkpoint.export_policy(str(tmp_path), jax.tree.map(lambda x: x[None], params), cfg, 3)
+    act = checkpoint.load_policy(str(tmp_path))
+    px = _pixels(jax.random.PRNGKey(1), 3, 2)
+    obs = Observation(state=jnp.zeros((3, 2, 12)), global_state=jnp.zeros((3, 2, 24)), pixels=px)
+    want = model.act(params, obs, jax.random.PRNGKey(0), deterministic=True)[0]
+    np.testing.assert_allclose(np.asarray(act(px)), np.asarray(want), rtol=1e-5, atol=1e-6)
+    assert float(jnp.abs(want).max()) > 1e-3  # scrambled parameters: the actions are not all zero
