@@ -32,6 +32,7 @@ def test_env_step_takes_lists_and_names_a_wrong_shape():
     (dict(log={"eval_every": -1}), "log.eval_every"), (dict(ppo={"gamma": 5.0}), "ppo.gamma"),
     (dict(ppo={"actor_lr": float("nan")}), "ppo.actor_lr"), (dict(repr={"beta2": -1.0}), "repr.beta2"),
     (dict(repr={"log_sigma_min": 3.0}), "log_sigma_min"), (dict(agents=-3), "agents must be"),
+    (dict(precision="fp16"), "precision must be 'fp32' or 'bf16'"),
 ])
 def test_config_values(over, words):
     with pytest.raises(config.ConfigError, match=words):

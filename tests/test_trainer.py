@@ -1,6 +1,8 @@
 """Trainer: gradient routing (spec §7), one compile per chunk, determinism, bit-identical resume,
 policy export, and the presets' hyperparameters against the paper table (spec §11)."""
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -183,6 +185,22 @@ def test_checkpoint_errors(tiny_trainer, tmp_path):
             f.write_bytes(b"\x00garbage" * 4)
     with pytest.raises(checkpoint.CheckpointError, match="corrupt"):
         checkpoint.restore(path, r, cfg)
+
+
+def test_checkpoint_of_older_code_reads_new_fields_as_their_defaults(tiny_trainer, tmp_path):
+    """A checkpoint whose config predates a field (here ``precision``) resumes when the field is at
+    its default now, and is refused with the field named when it is not."""
+    import json
+
+    cfg, tr = tiny_trainer
+    r = tr.init_seeds(seed_keys(cfg))
+    path = checkpoint.save(str(tmp_path), r, cfg)
+    meta = json.loads(open(path + ".json").read())
+    del meta["config"]["precision"]
+    open(path + ".json", "w").write(json.dumps(meta))
+    checkpoint.restore(path, r, cfg)
+    with pytest.raises(checkpoint.CheckpointError, match="precision: 'fp32' in the checkpoint, 'bf16' now"):
+        checkpoint.restore(path, r, dataclasses.replace(cfg, precision="bf16"))
 
 
 def test_policy_export_acts_like_the_trainer(tiny_trainer, tmp_path):
