@@ -17,7 +17,7 @@ import sys
 def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
     from envs.maqc.options import CONTACT_SOLVES
     from trvae_jax import variants
-    from trvae_jax.config import PRESETS
+    from trvae_jax.config import PRECISIONS, PRESETS
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--task", default="flock", help="flock or leader-follower")
@@ -56,7 +56,7 @@ def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
                     help="spread the one program over N local devices (default 1; trvae_jax/parallel.py)")
     ap.add_argument("--device-mode", choices=("data", "members"), default=None,
                     help="data: each seed's envs split over the devices (default); members: the seeds split")
-    ap.add_argument("--precision", choices=("fp32", "bf16"), default=None,
+    ap.add_argument("--precision", choices=PRECISIONS, default=None,
                     help="bf16: the image networks compute in bfloat16 (params, optimiser, losses float32); default fp32")
     ap.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                     help="log.time_limit_s: stop cleanly with a checkpoint before this many seconds; --resume continues")

@@ -23,6 +23,7 @@ from envs.maqc.options import EnvOptions, MAQCConfig
 from envs.maqc.options import validate as validate_env
 
 TASK_STEPS = {"flock": 2_000_000, "leader_follower": 1_000_000}  # paper Sec. 5.1
+PRECISIONS = ("fp32", "bf16")  # TrainConfig.precision
 
 
 class ConfigError(ValueError):
@@ -441,8 +442,8 @@ def validate(cfg: TrainConfig) -> None:
             f"ppo.num_envs * ppo.num_steps = {cfg.ppo.batch_pairs} (env, time) pairs do not divide into "
             f"ppo.num_mini_batch = {cfg.ppo.num_mini_batch} minibatches"
         )
-    if cfg.precision not in ("fp32", "bf16"):
-        raise ConfigError(f"precision must be 'fp32' or 'bf16', got {cfg.precision!r}")
+    if cfg.precision not in PRECISIONS:
+        raise ConfigError(f"precision must be {' or '.join(map(repr, PRECISIONS))}, got {cfg.precision!r}")
     if cfg.repr.rl_latent not in ("sample", "mean"):
         raise ConfigError(f"repr.rl_latent must be 'sample' or 'mean', got {cfg.repr.rl_latent!r}")
     if cfg.repr.recon_target not in ("sac_ae_5bit", "unit"):
