@@ -13,6 +13,7 @@ wall-clock; the PPO settings below are printed too (MAPPO's where Brax has the s
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import sys
 import time
@@ -37,9 +38,9 @@ def main(argv=None):
                     help="keep the PID state over resets (the original); default fresh controllers")
     args = ap.parse_args(argv)
 
-    from brax.training.agents.ppo import train as ppo
+    from envs import adapters  # first: it imports MJX without MJX's optional-Warp notices
 
-    from envs import adapters
+    ppo = importlib.import_module("brax.training.agents.ppo.train")
 
     if not hasattr(jax, "device_put_replicated"):  # brax 0.14.2's PPO calls it; jax 0.10 removed it
         jax.device_put_replicated = lambda x, devices: jax.tree.map(
