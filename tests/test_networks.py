@@ -109,8 +109,8 @@ def test_subpixel_conv_transpose_equals_flax_conv_transpose(k, s, c_in, f, hw):
     np.testing.assert_allclose(np.asarray(got), y, rtol=1e-5, atol=1e-5)
 
 
-def _conv_input_dtypes(fn, *args):
-    """The operand dtypes of every convolution and matmul in ``fn``'s jaxpr (nested jaxprs included)."""
+def _operand_dtypes(fn, *args):
+    """(primitive, operand dtypes) of every convolution and matmul in ``fn``'s jaxpr (nested jaxprs included)."""
     seen = []
 
     def walk(jaxpr):
@@ -143,12 +143,17 @@ def test_bf16_image_networks_compute_in_bf16_with_float32_params_and_outputs():
     np.testing.assert_allclose(ls16, ls32, atol=0.05)
     np.testing.assert_allclose(r16, r32, atol=0.05 * float(jnp.abs(r32).max()))
     assert float(jnp.abs(mu16 - mu32).max()) > 0  # the bf16 path is not the fp32 one
-    convs16 = [d for name, d in _conv_input_dtypes(lambda p: enc16.apply(p, img), pe) if name == "conv_general_dilated"]
-    convs32 = [d for name, d in _conv_input_dtypes(lambda p: enc32.apply(p, img), pe) if name == "conv_general_dilated"]
+    ops16 = _operand_dtypes(lambda p: enc16.apply(p, img), pe)
+    ops32 = _operand_dtypes(lambda p: enc32.apply(p, img), pe)
+    convs16 = [d for name, d in ops16 if name == "conv_general_dilated"]
     assert len(convs16) == 3 and all(d == ("bfloat16", "bfloat16") for d in convs16)
-    assert all(d == ("float32", "float32") for d in convs32)
-    deconvs = [d for name, d in _conv_input_dtypes(lambda p: dec16.apply(p, z), pd) if name == "conv_general_dilated"]
+    # the pixel head's 512 -> 64 matmul in bf16; the mu and log-sigma heads in float32
+    assert sorted(d for name, d in ops16 if name == "dot_general") == [("bfloat16", "bfloat16")] + [("float32", "float32")] * 2
+    assert all(d == ("float32", "float32") for _, d in ops32) and len(ops32) == 6
+    dec_ops = _operand_dtypes(lambda p: dec16.apply(p, z), pd)
+    deconvs = [d for name, d in dec_ops if name == "conv_general_dilated"]
     assert len(deconvs) == 3 and all(d == ("bfloat16", "bfloat16") for d in deconvs)
+    assert [d for name, d in dec_ops if name == "dot_general"] == [("bfloat16", "bfloat16")]  # the decoder's fc
     grads = jax.grad(lambda p: enc16.apply(p, img)[0].sum())(pe)
     assert {str(x.dtype) for x in jax.tree.leaves(grads)} == {"float32"}
 

@@ -191,13 +191,15 @@ def test_checkpoint_of_older_code_reads_new_fields_as_their_defaults(tiny_traine
     """A checkpoint whose config predates a field (here ``precision``) resumes when the field is at
     its default now, and is refused with the field named when it is not."""
     import json
+    import pathlib
 
     cfg, tr = tiny_trainer
     r = tr.init_seeds(seed_keys(cfg))
     path = checkpoint.save(str(tmp_path), r, cfg)
-    meta = json.loads(open(path + ".json").read())
+    meta_file = pathlib.Path(path + ".json")
+    meta = json.loads(meta_file.read_text())
     del meta["config"]["precision"]
-    open(path + ".json", "w").write(json.dumps(meta))
+    meta_file.write_text(json.dumps(meta))
     checkpoint.restore(path, r, cfg)
     with pytest.raises(checkpoint.CheckpointError, match="precision: 'fp32' in the checkpoint, 'bf16' now"):
         checkpoint.restore(path, r, dataclasses.replace(cfg, precision="bf16"))
