@@ -54,6 +54,11 @@ def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
     ap.add_argument("--tensorboard", action="store_true", help="also write TensorBoard events to <run-dir>/tb")
     ap.add_argument("--devices", default=None, metavar="N|all",
                     help="spread the one program over N local devices (default 1; trvae_jax/parallel.py)")
+    ap.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                    help="several processes (hosts): process 0's address; with --num-processes and --process-id, "
+                         "--devices then counts the devices of all processes (trvae_jax/parallel.py)")
+    ap.add_argument("--num-processes", type=int, default=None, help="processes of a multi-process run")
+    ap.add_argument("--process-id", type=int, default=None, help="this process's index, 0 .. --num-processes - 1")
     ap.add_argument("--device-mode", choices=("data", "members"), default=None,
                     help="data: each seed's envs split over the devices (default); members: the seeds split")
     ap.add_argument("--precision", choices=PRECISIONS, default=None,
@@ -95,11 +100,21 @@ def main(argv=None) -> int:
                 seed=args.seed, num_seeds=args.num_seeds, ppo=ppo, log=log, repr=rep, env=env)
     if args.total_steps is not None:
         over["total_steps"] = args.total_steps
+    multi = (args.coordinator, args.num_processes, args.process_id)
+    if any(x is not None for x in multi):
+        if any(x is None for x in multi):
+            ap.error("a multi-process run needs all of --coordinator, --num-processes and --process-id")
+        from trvae_jax import parallel
+
+        try:
+            parallel.initialize(*multi)  # before anything touches a device
+        except ConfigError as e:
+            ap.error(str(e))
     if args.devices is not None:
         if args.devices == "all":
             import jax
 
-            over["devices"] = len(jax.local_devices())
+            over["devices"] = len(jax.devices())  # one process: its own; several: all of theirs
         elif args.devices.isdigit():
             over["devices"] = int(args.devices)
         else:

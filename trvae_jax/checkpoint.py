@@ -41,6 +41,17 @@ def _ocp():
     return ocp
 
 
+def _checkpointer():
+    """Orbax's checkpointer for this process alone. The trees written are host arrays already
+    gathered from every device (and process), so one process writes them and each process reads
+    them on its own; orbax's default would make every process of a multi-process run take part
+    in every save (trvae_jax/parallel.py)."""
+    ocp = _ocp()
+    me = jax.process_index()
+    return ocp.StandardCheckpointer(
+        multiprocessing_options=ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me}))
+
+
 def latest(run_dir: str) -> str | None:
     """Path of the newest complete checkpoint in ``run_dir/checkpoints`` (or None)."""
     root = os.path.join(run_dir, "checkpoints")
@@ -62,7 +73,7 @@ def save(run_dir: str, runner, cfg: config_lib.TrainConfig, extra: dict | None =
     tmp = path + ".partial"
     if os.path.exists(tmp):
         shutil.rmtree(tmp)
-    ckptr = _ocp().StandardCheckpointer()
+    ckptr = _checkpointer()
     ckptr.save(tmp, _to_flat(jax.device_get(runner)))
     ckptr.wait_until_finished()
     if os.path.exists(path):
@@ -132,7 +143,7 @@ def restore(path: str, template, cfg: config_lib.TrainConfig):
     abstract = {f"{i:05d}": jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype)
                 for i, x in enumerate(leaves) if np.size(x) > 0}
     try:
-        restored = _ocp().StandardCheckpointer().restore(os.path.abspath(path), abstract)
+        restored = _checkpointer().restore(os.path.abspath(path), abstract)
     except Exception as e:  # orbax raises many types for truncated / corrupt files
         raise CheckpointError(f"checkpoint {path} is corrupt or incomplete: {type(e).__name__}: {str(e)[:300]}") from None
     out = []

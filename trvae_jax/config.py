@@ -355,7 +355,7 @@ def rollout_bytes(cfg: TrainConfig) -> int:
 def _device_memory_bytes() -> int:
     import jax
 
-    dev = jax.devices()[0]
+    dev = jax.local_devices()[0]  # this process's own (several processes: jax.devices()[0] may be another's)
     try:
         stats = dev.memory_stats() or {}
         if "bytes_limit" in stats:

@@ -120,7 +120,8 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
     A run directory that already holds a run is refused unless ``resume`` (continue it from its
     newest checkpoint) or ``overwrite`` (delete it first) says what to do with it.
     """
-    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+    main = parallel.is_main()  # of several processes, only process 0 prints and writes (parallel.py)
+    say = (lambda *a: None) if quiet or not main else (lambda *a: print(*a, flush=True))
     t_enter = time.perf_counter()  # log.time_limit_s counts from here
     config_lib.validate(cfg)
     k = cfg.num_seeds
@@ -139,12 +140,14 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
     elif taken and not overwrite:
         raise config_lib.ConfigError(f"{run_dir} already holds a run: pass --resume to continue it, --overwrite to "
                                      "replace it, or another --run-dir")
-    elif taken:
+    parallel.barrier("run directory checked")  # every process has seen it before process 0 changes it
+    if taken and not resume and main:
         import shutil
 
         shutil.rmtree(run_dir)
         say(f"--overwrite: removed the old run in {run_dir}")
-    os.makedirs(run_dir, exist_ok=True)
+    if main:
+        os.makedirs(run_dir, exist_ok=True)
     points = [_Point(run_dir if sweep is None else os.path.join(run_dir, sweep.point_name(p)), c, slice(i * k, (i + 1) * k))
               for i, (p, c) in enumerate(zip(sweep.points if sweep else [None], point_cfgs))]
 
@@ -159,7 +162,8 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
         f"{members} x {cfg.ppo.num_envs} envs x {cfg.ppo.num_steps} steps; "
         f"{cfg.num_iterations} iterations{planned_note}; rollout buffer {gb:.3f} GB; device "
         + (f"{jax.devices()[0].device_kind}" if cfg.devices == 1 else
-           f"{cfg.devices} x {jax.devices()[0].device_kind} ({cfg.device_mode} parallel)"))
+           f"{cfg.devices} x {jax.devices()[0].device_kind} ({cfg.device_mode} parallel"
+           + (f", {jax.process_count()} processes)" if parallel.multi_process() else ")")))
     trainer = make_train(prog)
     # Every point trains the same seeds (common random numbers across the grid).
     runner = trainer.init_seeds(jnp.tile(seed_keys(cfg), (len(points), 1)))
@@ -173,28 +177,28 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
                                        + (f"the sweep {meta['sweep']['grid']}" if meta.get("sweep") else "a run without --grid")
                                        + ", not by " + (f"the sweep {sweep.to_dict()['grid']}" if sweep else "a run without --grid"))
         wall_offset = float(meta.get("wall_s", 0.0))
-        dropped = sum(_truncate_metrics(os.path.join(p.dir, "metrics.jsonl"), meta["iteration"]) for p in points)
+        dropped = sum(_truncate_metrics(os.path.join(p.dir, "metrics.jsonl"), meta["iteration"]) for p in points) if main else 0
         say(f"resumed from {path} (iteration {meta['iteration']}, {meta['env_steps']} env steps"
             + (f"; dropped {dropped} metric rows written after it)" if dropped else ")"))
     # Only now, after a resume was accepted: config.json describes the run in each directory.
     versions = _versions()
-    for p in points:
+    for p in points if main else []:
         os.makedirs(p.dir, exist_ok=True)
         with open(os.path.join(p.dir, "config.json"), "w") as f:
             json.dump({"config": config_lib.to_dict(p.cfg), "versions": versions}, f, indent=1)
-    if sweep:
+    if sweep and main:
         with open(os.path.join(run_dir, "sweep.json"), "w") as f:
             json.dump({**sweep.to_dict(), "config": config_lib.to_dict(cfg), "versions": versions}, f, indent=1)
 
     runner = parallel.place(runner, prog)  # on cfg.devices devices (a checkpoint of N resumes on M)
-    start_it = int(np.asarray(runner.iteration)[0])
+    start_it = int(parallel.to_host(runner.iteration)[0])
     per_chunk = cfg.log.iters_per_chunk
     if start_it >= planned:
         say(f"{run_dir} is already complete ({start_it} of {planned} iterations): nothing to do")
         return {"compile_s": 0.0, "run_dir": run_dir, "last": {}, "last_return": float("nan"), "eval_return": None,
                 "train_s": 0.0, "iterations": start_it, "runner": runner, "complete": True}
-    boards = [_Board(p.dir, cfg.log.tensorboard) for p in points]
-    eval_keys = jnp.tile(jax.random.split(jax.random.PRNGKey(cfg.seed + 10_000), k), (len(points), 1))
+    boards = [_Board(p.dir, cfg.log.tensorboard and main) for p in points]
+    eval_keys = parallel.replicate(jnp.tile(jax.random.split(jax.random.PRNGKey(cfg.seed + 10_000), k), (len(points), 1)), prog)
     say(f"compiling the training chunk ({per_chunk} iterations; on a CPU this takes a minute or more) ...")
     t0 = time.perf_counter()
     compiled = trainer.chunk.lower(runner).compile()
@@ -215,15 +219,14 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
         tc = time.perf_counter()
         runner, metrics = compiled(runner)
         runner = parallel.place(runner, prog)
-        metrics = jax.device_get(metrics)  # [members, iters] scalars only
+        metrics, counters = parallel.to_host((metrics, (runner.iteration, runner.env_steps)))  # scalars only
         dt = time.perf_counter() - tc
         chunk_times.append(dt)
-        it = int(np.asarray(runner.iteration)[0])
-        steps = int(np.asarray(runner.env_steps)[0])
+        it, steps = (int(c[0]) for c in counters)
         chunk_i += 1
         sps = cfg.steps_per_iteration * per_chunk * prog.num_seeds / dt  # the whole program's
         for pi, (p, board) in enumerate(zip(points, boards)):
-            with open(os.path.join(p.dir, "metrics.jsonl"), "a") as f:
+            with open(os.path.join(p.dir, "metrics.jsonl"), "a") if main else open(os.devnull, "w") as f:
                 for j in range(per_chunk):
                     row = {"iteration": it - per_chunk + j + 1, "env_steps": steps - (per_chunk - 1 - j) * cfg.steps_per_iteration,
                            "wall_s": wall_offset + time.perf_counter() - wall0}
@@ -258,30 +261,34 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
         done = it >= planned
         if cfg.log.eval_every and (done or (it // cfg.log.eval_every) != ((it - per_chunk) // cfg.log.eval_every)):
             te = time.perf_counter()
-            ret = np.asarray(jax.device_get(trainer.evaluate(runner.train.params, eval_keys)))  # [members, episodes]
+            ret = np.asarray(parallel.to_host(trainer.evaluate(runner.train.params, eval_keys)))  # [members, episodes]
             eval_ret = ret.mean(axis=1)
             eval_s = time.perf_counter() - te
             for p, board in zip(points, boards):
                 row = {"iteration": it, "env_steps": steps, "eval/return": float(ret[p.members].mean()),
                        "eval/return_seeds": eval_ret[p.members].tolist(), "eval/seconds": eval_s}
-                with open(os.path.join(p.dir, "metrics.jsonl"), "a") as f:
-                    f.write(json.dumps(row) + "\n")
+                if main:
+                    with open(os.path.join(p.dir, "metrics.jsonl"), "a") as f:
+                        f.write(json.dumps(row) + "\n")
                 board.scalars(row)
             say(f"  eval: deterministic return {_fmt(float(ret.mean()))} over {trainer.eval_episodes} distinct episode(s) "
                 f"x {prog.num_seeds} {'member' if sweep else 'seed'}(s)"
                 + ("" if not sweep else ("; by point: " + " | ".join(
                     f"{os.path.basename(p.dir)} {_fmt(float(ret[p.members].mean()))}" for p in points))))
         # Would one more chunk (its eval and a checkpoint after it) overrun log.time_limit_s?
-        out_of_time = bool(cfg.log.time_limit_s) and not done and (
+        out_of_time = parallel.agree(bool(cfg.log.time_limit_s) and not done and (
             time.perf_counter() - t_enter + max(chunk_times[1:] or chunk_times) + eval_s
-            + 2 * (save_s if save_s is not None else 30.0) > cfg.log.time_limit_s)
+            + 2 * (save_s if save_s is not None else 30.0) > cfg.log.time_limit_s))
         if done or out_of_time or (cfg.log.checkpoint_every and chunk_i % cfg.log.checkpoint_every == 0):
             ts = time.perf_counter()
-            ckpt.save(run_dir, runner, prog, keep=cfg.log.keep_checkpoints,
-                      extra={"wall_s": wall_offset + time.perf_counter() - wall0, **({"sweep": sweep.to_dict()} if sweep else {})})
-            for p in points:
-                params = jax.tree.map(lambda x, sl=p.members: x[sl], runner.train.params)
-                ckpt.export_policy(p.dir, params, p.cfg, trainer.env.action_size)
+            host = parallel.to_host(runner)  # every process takes part in the gather; process 0 writes
+            if main:
+                ckpt.save(run_dir, host, prog, keep=cfg.log.keep_checkpoints,
+                          extra={"wall_s": wall_offset + time.perf_counter() - wall0, **({"sweep": sweep.to_dict()} if sweep else {})})
+                for p in points:
+                    params = jax.tree.map(lambda x, sl=p.members: x[sl], host.train.params)
+                    ckpt.export_policy(p.dir, params, p.cfg, trainer.env.action_size)
+            parallel.barrier("checkpoint written")
             save_s = time.perf_counter() - ts
         if out_of_time:
             stopped = True

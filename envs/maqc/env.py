@@ -49,7 +49,9 @@ class MAQCEnv:
                 solver_iterations=cfg.solver_iterations,
                 ls_iterations=cfg.ls_iterations,
             )
-            self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
+            # On this process's own first device: MJX's default, jax.devices()[0], is process 0's
+            # device in a multi-process run (trvae_jax/parallel.py).
+            self.mjx_model = mjx.put_model(self.mj_model, device=jax.local_devices()[0], impl="jax")
             self._geom_drone = jnp.asarray(self.scene_info.geom_drone)
             if cfg.contact_solve == "blocks":
                 self.block_plan = contact_solver.plan_for(self.mj_model, self.num_agents)
@@ -90,7 +92,7 @@ class MAQCEnv:
         drones = dynamics.initial_drones(pos, quat, zeros, zeros)
         data = None
         if self._uses_mjx:
-            data = mjx.make_data(self.mjx_model, impl="jax")
+            data = mjx.make_data(self.mjx_model, device=jax.local_devices()[0], impl="jax")
             qpos, qvel = dynamics.drones_to_qpos_qvel(drones, data.qpos, data.qvel)
             data = data.replace(qpos=qpos, qvel=qvel)
         key, sub = jax.random.split(key)
