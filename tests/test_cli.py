@@ -167,3 +167,37 @@ def test_bad_input_one_clear_message(args, message):
 def test_resume_without_checkpoint_is_an_error(tmp_path):
     p = _train("--preset", "cpu-smoke", "--run-dir", str(tmp_path / "empty"), "--resume", timeout=300)
     assert p.returncode == 2 and "no checkpoint" in p.stderr and "Traceback" not in p.stderr, p.stderr[-2000:]
+
+
+@pytest.mark.slow
+def test_resume_after_kill_9_continues_bit_identically(tmp_path):
+    """A TRVAE run killed by SIGKILL (no clean stop: mid-chunk or mid-checkpoint) resumes from its
+    newest complete checkpoint and ends with every metric value equal to the uninterrupted run's."""
+    import signal
+    import time
+
+    args = ["--preset", "cpu-smoke", "--variant", "trvae", "--agents", "2", "--total-steps", "768",
+            "--iters-per-chunk", "1", "--eval-every", "2", "--set", "log.eval_episodes=1"]
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    p = _train(*args, "--run-dir", str(whole))
+    assert p.returncode == 0, p.stderr[-3000:]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *args, "--run-dir", str(cut)], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    t0 = time.time()
+    while not (cut / "checkpoints" / "2.json").exists():
+        assert proc.poll() is None and time.time() - t0 < 900, "the run ended before its second checkpoint"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    p = _train(*args, "--run-dir", str(cut), "--resume")
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert re.search(r"resumed from \S+/checkpoints/(\d+) \(iteration \1,", p.stdout), p.stdout[-2000:]
+
+    def values(d):
+        clock = ("wall_s", "perf/env_steps_per_s", "eval/seconds")
+        return [{k: v for k, v in json.loads(x).items() if k not in clock} for x in (d / "metrics.jsonl").open()]
+
+    a, b = values(whole), values(cut)
+    assert [r["iteration"] for r in b] == [r["iteration"] for r in a] and len(a) == 6 + 3  # 6 train rows, 3 evals
+    assert b == a  # every value equal, not merely close

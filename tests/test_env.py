@@ -216,9 +216,13 @@ def test_32_agents(task):
 
 
 @pytest.mark.slow
-def test_1e5_random_steps_no_nan():
-    env = envs.AutoReset(envs.make("flock", 4, "RPM", obs="kin"))
+@pytest.mark.parametrize("action", ["PID", "DYN", "RPM"])
+def test_1e5_random_steps_no_nan(action):
+    """The soak: 100k steps per action layer of uniform actions at 3x the action range, through
+    resets: no step turns non-finite (none is rolled back and flagged), positions and rewards stay finite."""
+    env = envs.AutoReset(envs.make("flock", 4, action, obs="kin"))
     final, (pos, rew, done, nonfinite, _) = _rollout(env, 64, 1563, 3.0, jax.random.PRNGKey(3))
+    assert not np.asarray(nonfinite).any()
     assert np.isfinite(np.asarray(pos)).all() and np.isfinite(np.asarray(rew)).all()
     assert int(final.episode.finished.sum()) >= 64 * 6
 
