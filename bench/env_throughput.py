@@ -15,7 +15,10 @@ defaults: 4 landmarks resting on the ground, state observations, no camera), ``l
 mass matrix and Newton Hessian by body blocks, ``contact_solve="blocks"``, the default; the hub's
 Cholesky by the solver library), ``landmarks_blocked`` (the same with the hub factorised 6 x 6
 block by block, ``BlockPlan.hub_solve="blocked"``), ``landmarks_mjxrows`` (the block solve with
-MJX's own ``make_constraint`` instead of the contact rows built from static bodies).
+MJX's own ``make_constraint`` instead of the contact rows built from static bodies),
+``landmarks_sleep`` (the landmarks with ``sleeping_landmarks``: once they rest and while no drone
+is near, the drones step in the drones-only scene; the untimed warm-up call lets them settle).
+Envs step through ``env.step_batch`` (``vmap(env.step)`` with batch-level branches).
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ VARIANTS = {
     "landmarks_blocks": dict(landmarks=True, contact_solve="blocks"),
     "landmarks_blocked": dict(landmarks=True, contact_solve="blocks", _hub_solve="blocked"),
     "landmarks_mjxrows": dict(landmarks=True, contact_solve="blocks", _mjx_rows=True),
+    "landmarks_sleep": dict(landmarks=True, sleeping_landmarks=True),
 }
 
 
@@ -107,7 +111,7 @@ def set_solver(env, solver=None, iterations=None, ls_iterations=None):
 
 
 def bench(env, num_envs, steps, repeats):
-    step = jax.vmap(env.step)
+    step = env.step_batch
 
     def run(s, key):
         def body(s, k):

@@ -59,6 +59,7 @@ class EnvState:
     key: Array  # PRNG key for in-episode noise
     episode: EpisodeStats
     frame: Any = None  # u8[A, 48, 64, 4] last clean camera frames (vision obs), held between renders
+    sleep: Any = None  # i32[] env steps the landmarks have been at rest (sleeping_landmarks; maqc/sleep.py)
 
 
 def zero_stats(dtype) -> EpisodeStats:

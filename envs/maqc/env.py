@@ -7,6 +7,8 @@ construction and closed over, so nothing branches on a mode at run time.
 
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,10 +16,19 @@ from jax import Array
 from mujoco import mjx
 
 from envs.core import Box, EnvState, Observation, zero_stats
-from envs.maqc import camera, contact_solver, control, dynamics, scene, tasks
+from envs.maqc import camera, contact_solver, control, dynamics, scene, sleep, tasks
 from envs.maqc import rotation as rot
 from envs.maqc.constants import CF2X, DRONE, PID, PIDGains
 from envs.maqc.options import MAQCConfig, validate
+
+
+class _DronesOnly(NamedTuple):
+    """The drones-only MJX scene that steps an env whose landmarks sleep."""
+
+    model: Any
+    data: Any  # mjx.Data template
+    plan: Any  # contact_solver.BlockPlan or None
+    geom_drone: Any
 
 
 class MAQCEnv:
@@ -55,6 +66,16 @@ class MAQCEnv:
             self._geom_drone = jnp.asarray(self.scene_info.geom_drone)
             if cfg.contact_solve == "blocks":
                 self.block_plan = contact_solver.plan_for(self.mj_model, self.num_agents)
+        self._sleep = None  # the drones-only scene of sleeping landmarks (sleep.py)
+        if cfg.sleeping_landmarks:
+            mj_small, info_small = scene.build_model(
+                self.num_agents, drone, landmarks=False, drone_collision=cfg.drone_collision, jacobian=jac,
+                solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations)
+            small = mjx.put_model(mj_small, device=jax.local_devices()[0], impl="jax")
+            self._sleep = _DronesOnly(
+                model=small, data=mjx.make_data(small, device=jax.local_devices()[0], impl="jax"),
+                plan=contact_solver.plan_for(mj_small, self.num_agents) if cfg.contact_solve == "blocks" else None,
+                geom_drone=jnp.asarray(info_small.geom_drone))
         self._init_pos = drone.init_positions(self.num_agents)
         self.vision = cfg.obs == "rgbd"
         self.camera_cfg = camera.CameraConfig(shadows=cfg.shadows)
@@ -112,6 +133,7 @@ class MAQCEnv:
             key=key,
             episode=zero_stats(dt),
             frame=frame,
+            sleep=None if self._sleep is None else jnp.zeros((), jnp.int32),
         )
 
     # -- step -----------------------------------------------------------------------------------
@@ -121,7 +143,7 @@ class MAQCEnv:
         self._check_action(action, 0)
         # Geometry and dynamics at full float32 precision on GPU (mjx-platform.md §8).
         with jax.default_matmul_precision("highest"):
-            return self._step(state, action.astype(self.dtype), render=True)[0]
+            return self._step(state, action.astype(self.dtype), render=True, physics="auto")[0]
 
     def step_batch(self, states: EnvState, actions: Array, axis_name: str | None = None) -> EnvState:
         """``vmap(step)`` over a leading env axis, with the render hold decided for the batch.
@@ -134,10 +156,11 @@ class MAQCEnv:
         """
         actions = jnp.asarray(actions)
         self._check_action(actions, 1)
-        if not self.vision or self.cfg.render_every == 1:
-            return jax.vmap(self.step)(states, actions)
+        hold = self.vision and self.cfg.render_every > 1
         with jax.default_matmul_precision("highest"):
-            s, subs = jax.vmap(lambda st, a: self._step(st, a, render=False))(states, actions.astype(self.dtype))
+            s, subs = self._physics_batch(states, actions.astype(self.dtype), render=not hold, axis_name=axis_name)
+            if not hold:
+                return s
             fresh = self._fresh_frame(states.step)  # [E]
             need = jnp.any(fresh).astype(jnp.int32)
             if axis_name is not None:
@@ -151,6 +174,43 @@ class MAQCEnv:
             frame = jax.lax.cond(need > 0, new_frames, lambda: states.frame)
             obs = jax.vmap(self._observe)(s.drones, frame, subs)
         return s.replace(frame=frame, obs=obs)
+
+    def _physics_batch(self, states: EnvState, actions: Array, render: bool, axis_name: str | None):
+        """``vmap(_step)`` over the batch. With sleeping landmarks the drones-only scene is a real
+        branch, taken when every env's landmarks sleep (over ``axis_name`` too); otherwise every
+        env steps in MJX's full scene and the sleeping envs' landmarks are held frozen. So this
+        equals ``vmap(step)`` (which picks the scene per env) except that a sleeping env's drones
+        with active contact rows of their own (on the ground, against each other) are solved with
+        the landmarks' resting rows in the same Newton solve when another env is awake: they then
+        differ at the solver's tolerance. Picking per env under ``vmap`` would run both scenes for
+        every env (docs/physics.md measures why that does not pay)."""
+        def batch(physics):
+            return lambda: jax.vmap(lambda st, a: self._step(st, a, render=render, physics=physics))(states, actions)
+
+        if self._sleep is None:
+            return batch("full")()
+        asleep = jax.vmap(self._asleep)(states)
+        n, total = jnp.sum(asleep.astype(jnp.int32)), asleep.size
+        if axis_name is not None:
+            n, total = jax.lax.psum(n, axis_name), jax.lax.psum(total, axis_name)
+
+        def full_held():
+            s, subs = batch("full")()
+            i, j = 7 * self.num_agents, 6 * self.num_agents
+            keep = asleep[:, None]
+            qpos = s.data.qpos.at[:, i:].set(jnp.where(keep, states.data.qpos[:, i:], s.data.qpos[:, i:]))
+            qvel = s.data.qvel.at[:, j:].set(jnp.where(keep, 0.0, s.data.qvel[:, j:]))
+            return s.replace(data=s.data.replace(qpos=qpos, qvel=qvel)), subs
+
+        return jax.lax.cond(n == total, batch("frozen"), full_held)
+
+    def _asleep(self, state: EnvState) -> Array:
+        """bool[]: this env's landmarks sleep through the coming step (sleep.py's rule)."""
+        lm_pos, lm_quat = self.landmark_poses_of(state.data)
+        info = self.scene_info
+        return sleep.asleep(state.sleep, state.drones.pos, state.drones.vel, lm_pos, lm_quat,
+                            jnp.asarray(info.landmark_com_offset), jnp.asarray(scene.LANDMARK_BOUND_RADIUS[: info.num_landmarks], self.dtype),
+                            sleep.drone_bound_radius(self.c), self.c.aggr_phy_steps * self.c.dt)
 
     def _fresh_frame(self, step: Array) -> Array:
         """The render hold: the step leaving ``step`` renders a new frame (steps 1, 1+k, ...)."""
@@ -191,6 +251,11 @@ class MAQCEnv:
 
     def physics_step(self, drones, data, rpm: Array):
         """One 1/240 s physics step with the RPMs held: returns (drones, data, contact [A])."""
+        return self._physics_step_in(drones, data, rpm, self.mjx_model if self._uses_mjx else None,
+                                     self.block_plan, self._geom_drone if self._uses_mjx else None)
+
+    def _physics_step_in(self, drones, data, rpm: Array, model, plan, geom_drone):
+        """``physics_step`` in the MJX scene ``model`` (with ``plan`` and ``geom_drone`` of it)."""
         cfg, c = self.cfg, self.c
         no_contact = jnp.zeros((self.num_agents,), bool)
         if cfg.physics == "DYN":
@@ -201,12 +266,38 @@ class MAQCEnv:
             return drones, data, no_contact
         if data is None:
             return dynamics.pyb_step(drones, rpm, c, cfg.physics), None, no_contact
-        data, drones = dynamics.pyb_step_mjx(self.mjx_model, data, drones, rpm, c, cfg.physics, self.block_plan)
-        contact = dynamics.contact_flags(data, self._geom_drone, self.num_agents)
+        data, drones = dynamics.pyb_step_mjx(model, data, drones, rpm, c, cfg.physics, plan)
+        contact = dynamics.contact_flags(data, geom_drone, self.num_agents)
         return drones, data, contact
 
-    def _step(self, state: EnvState, action: Array, render: bool) -> tuple[EnvState, Array]:
+    def _substeps(self, drones, data, rpm: Array, step):
+        """The env step's ``aggr_phy_steps`` physics steps of ``step``: (drones, data, contact [A])."""
+        def sub(carry, _):
+            drones, data, contact = carry
+            with jax.named_scope("physics"):
+                drones, data, hit = step(drones, data, rpm)
+            return (drones, data, contact | hit), None
+
+        init = (drones, data, jnp.zeros((self.num_agents,), bool))
+        return jax.lax.scan(sub, init, None, length=self.c.aggr_phy_steps)[0]
+
+    def _frozen_substeps(self, drones, data, rpm: Array):
+        """``_substeps`` with the landmarks asleep: the drones step in the drones-only scene (their
+        dofs come first in both), the landmarks hold their poses at zero velocity."""
+        a, sm = self.num_agents, self._sleep
+        small = sm.data.replace(qpos=data.qpos[: 7 * a], qvel=data.qvel[: 6 * a],
+                                qacc_warmstart=data.qacc_warmstart[: 6 * a], time=data.time)
+        drones, small, contact = self._substeps(
+            drones, small, rpm, lambda d, x, r: self._physics_step_in(d, x, r, sm.model, sm.plan, sm.geom_drone))
+        data = data.replace(qpos=data.qpos.at[: 7 * a].set(small.qpos),
+                            qvel=data.qvel.at[: 6 * a].set(small.qvel).at[6 * a :].set(0.0),
+                            qacc_warmstart=data.qacc_warmstart.at[: 6 * a].set(small.qacc_warmstart), time=small.time)
+        return drones, data, contact
+
+    def _step(self, state: EnvState, action: Array, render: bool, physics: str) -> tuple[EnvState, Array]:
         """One env step; with ``render=False`` the frame is held (``step_batch`` renders).
+        ``physics``: 'full' (the scene as built), 'frozen' (the landmarks asleep) or 'auto' (by
+        ``_asleep``; 'full' without sleeping landmarks).
 
         Returns the new state and the key of this step's observation noise.
         """
@@ -214,14 +305,14 @@ class MAQCEnv:
         with jax.named_scope("action_layer"):  # scopes name the kernels in a profile
             ctrl, rpm = self.action_to_rpm(state, action)
 
-        def sub(carry, _):
-            drones, data, contact = carry
-            with jax.named_scope("physics"):
-                drones, data, hit = self.physics_step(drones, data, rpm)
-            return (drones, data, contact | hit), None
-
-        init = (state.drones, state.data, jnp.zeros((self.num_agents,), bool))
-        (drones, data, contact), _ = jax.lax.scan(sub, init, None, length=c.aggr_phy_steps)
+        full = lambda: self._substeps(state.drones, state.data, rpm, self.physics_step)  # noqa: E731
+        if self._sleep is None or physics == "full":
+            drones, data, contact = full()
+        elif physics == "frozen":
+            drones, data, contact = self._frozen_substeps(state.drones, state.data, rpm)
+        else:
+            drones, data, contact = jax.lax.cond(
+                self._asleep(state), lambda: self._frozen_substeps(state.drones, state.data, rpm), full)
 
         # A non-finite state is rolled back and ends the episode; it never propagates.
         leaves = jax.tree.leaves((drones, ctrl))
@@ -230,6 +321,10 @@ class MAQCEnv:
         drones = keep(drones, state.drones)
         ctrl = keep(ctrl, state.ctrl)
         data = keep(data, state.data) if data is not None else None
+        rest = None
+        if self._sleep is not None:
+            n_l = self.scene_info.num_landmarks
+            rest = keep(sleep.rest_count(state.sleep, data.qvel[6 * self.num_agents :].reshape(n_l, 6)), state.sleep)
 
         frame, key = state.frame, state.key
         if self.vision:
@@ -256,6 +351,7 @@ class MAQCEnv:
             nonfinite=~finite,
             contact=contact,
             step=state.step + 1,
+            sleep=rest,
         )
         return new, sub
 

@@ -64,6 +64,10 @@ class EnvOptions:
     the same solution up to float32 rounding); 'mjx': ``mjx.forward`` as is. 'blocks' is the
     default because it measured faster with landmarks (docs/physics.md, docs/benchmarks.md).
     Without landmarks both are ``mjx.forward``."""
+    sleeping_landmarks: bool = False
+    """Speed option (the original never lets a landmark sleep): landmarks at rest with no drone
+    near leave the solve, frozen, and the drones step with the drones-only model until a drone
+    comes near (``sleep.py`` gives the rule; docs/physics.md what it changes)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,6 +118,13 @@ def validate(cfg: MAQCConfig) -> None:
     _check_choice("reward_form", cfg.reward_form, tasks.REWARD_FORMS)
     _check_choice("jacobian", cfg.jacobian, ("auto", "sparse", "dense"))
     _check_choice("contact_solve", cfg.contact_solve, CONTACT_SOLVES)
+    if not isinstance(cfg.sleeping_landmarks, (bool, np.bool_)):
+        raise ValueError(f"sleeping_landmarks must be true or false, got {cfg.sleeping_landmarks!r}")
+    if cfg.sleeping_landmarks:
+        has_landmarks = cfg.landmarks if cfg.landmarks is not None else cfg.obs != "kin"
+        if not has_landmarks or cfg.backend != "mjx" or cfg.physics == "DYN":
+            raise ValueError("sleeping_landmarks needs landmarks in MJX's solve: landmarks loaded (obs='rgbd' or "
+                             "landmarks=True), backend='mjx' and a PYB physics mode (DYN never moves them)")
     if isinstance(cfg.num_agents, bool) or not isinstance(cfg.num_agents, (int, np.integer)):
         raise ValueError(f"num_agents must be an integer >= 1, got {cfg.num_agents!r}")
     if cfg.num_agents < 1:

@@ -35,6 +35,10 @@ _LANDMARK_GEOMS = {
 }
 LANDMARK_MASS = 0.1  # kg (spec §4.4)
 LANDMARK_COM_OFFSET = np.array([_LANDMARK_GEOMS[n][2] for n in LANDMARK_NAMES])  # body frame [4, 3]
+# Radius of a sphere about each proxy's centre that holds it (sphere: its radius; box: its
+# half-diagonal), for the wake test of sleeping landmarks (sleep.py) [4]
+LANDMARK_BOUND_RADIUS = np.array([float(np.linalg.norm(np.array(_LANDMARK_GEOMS[n][1].split(), float)))
+                                  for n in LANDMARK_NAMES])
 
 
 @dataclasses.dataclass(frozen=True)

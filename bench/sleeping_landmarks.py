@@ -1,0 +1,74 @@
+"""Sleeping landmarks under a trained policy: how often they sleep, and what it buys.
+
+    python bench/sleeping_landmarks.py RUN_DIR [--envs 20] [--episodes 2]
+
+Plays the policy exported in RUN_DIR (a TrueState run: KIN observations) with stochastic
+actions in E envs of its task and action layer, with the landmarks loaded (the vision scene's
+physics, no camera) and ``AutoReset``, through ``step_batch`` as the trainer steps envs. Prints
+the share of env steps whose landmarks sleep, of batch steps where all envs' landmarks sleep
+(the drones-only branch) and where none do, then env steps/s with ``sleeping_landmarks`` off and
+on (median of 3 calls of one compiled scan) and the compile times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+import envs  # noqa: E402
+from trvae_jax import config as config_lib  # noqa: E402
+from trvae_jax.checkpoint import load_policy  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run_dir")
+    ap.add_argument("--envs", type=int, default=20)
+    ap.add_argument("--episodes", type=int, default=2)
+    args = ap.parse_args(argv)
+    import json
+
+    cfg = config_lib.from_dict(json.load(open(os.path.join(args.run_dir, "config.json")))["config"])
+    act = load_policy(args.run_dir)
+    e = args.envs
+    dev = jax.devices()[0]
+    print(f"# {dev.platform} {dev.device_kind}; {cfg.task_name} {cfg.action} N={cfg.agents}, policy {args.run_dir}, E={e}")
+    for sleeping in (False, True):
+        env = envs.make(cfg.task_name, cfg.agents, cfg.action, obs="kin", landmarks=True,
+                        sleeping_landmarks=sleeping, auto_reset=True)
+        steps = args.episodes * env.episode_steps
+
+        def body(s, k):
+            asleep = jax.vmap(env.env._asleep)(s) if sleeping else np.zeros((e,), bool)
+            return env.step_batch(s, act(s.obs, key=k)), asleep
+
+        def roll(key):
+            s = jax.vmap(env.reset)(jax.random.split(key, e))
+            s, asleep = jax.lax.scan(body, s, jax.random.split(key, steps))
+            return s.drones.pos, asleep
+
+        t0 = time.perf_counter()
+        f = jax.jit(roll).lower(jax.random.PRNGKey(0)).compile()
+        compile_s = time.perf_counter() - t0
+        times = []
+        for r in range(3):
+            t0 = time.perf_counter()
+            _, asleep = jax.block_until_ready(f(jax.random.PRNGKey(r)))
+            times.append(time.perf_counter() - t0)
+        line = f"sleeping_landmarks={sleeping}: {e * steps / np.median(times):,.0f} env steps/s, compile {compile_s:.1f} s"
+        if sleeping:
+            a = np.asarray(asleep)
+            line += (f"; env steps asleep {a.mean():.3f}, batch steps all asleep {a.all(1).mean():.3f}, "
+                     f"none asleep {(~a).all(1).mean():.3f}")
+        print(line, flush=True)
+
+
+if __name__ == "__main__":
+    main()

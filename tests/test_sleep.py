@@ -1,0 +1,117 @@
+"""Sleeping landmarks (``sleeping_landmarks``, envs/maqc/sleep.py), against the always-awake solve:
+drones in free flight follow the same trajectories to the bit while the landmarks sleep, the
+landmarks fall asleep on the step the rule names and stay frozen, a drone flying into a landmark
+wakes it before the first contact and pushes it as in the always-awake solve, and the batched
+step gives ``vmap(step)`` in free flight, whichever branch its envs make it take."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs.maqc import dynamics, sleep
+
+A = 4
+T = 40  # steps of every rollout (one compiled rollout per env); RPM layer: action 0 is hover
+
+
+class _Env:
+    """An env and its one compiled rollout: (final state, (drone pos, landmark qpos, landmark
+    qvel, contact flags, asleep before each step))."""
+
+    def __init__(self, sleeping):
+        self.env = envs.make("flock", A, "RPM", obs="kin", landmarks=True, sleeping_landmarks=sleeping)
+
+        def body(s, a):
+            before = self.env._asleep(s) if s.sleep is not None else jnp.zeros((), bool)
+            s = self.env.step(s, a)
+            return s, (s.drones.pos, s.data.qpos[7 * A :], s.data.qvel[6 * A :], s.contact, before)
+
+        self.rollout = jax.jit(lambda s, acts: jax.lax.scan(body, s, acts))
+
+
+@pytest.fixture(scope="module")
+def pair():
+    return _Env(False), _Env(True)
+
+
+def _rollout(e, state, actions):
+    return e.rollout(state, actions)
+
+
+def _settled(e):
+    """The sleeping env after T hovering steps: its landmarks asleep."""
+    return _rollout(e, e.env.reset(jax.random.PRNGKey(0)), jnp.zeros((T, A, 4)))[0]
+
+
+def test_landmarks_sleep_on_the_step_the_rule_names_and_drones_keep_their_trajectories(pair):
+    awake, sleepy = pair
+    climb = jnp.full((T, A, 4), 0.3)  # every drone climbs, far from the landmarks (1 m away)
+    _, (pos0, lq0, lv0, _, _) = _rollout(awake, awake.env.reset(jax.random.PRNGKey(0)), climb)
+    _, (pos1, lq1, _, _, asleep) = _rollout(sleepy, sleepy.env.reset(jax.random.PRNGKey(0)), climb)
+    np.testing.assert_array_equal(np.asarray(pos1), np.asarray(pos0))  # to the bit: no drone contact rows
+    # the rule, read off the always-awake run: REST_STEPS steps in a row below both thresholds
+    lv0 = np.asarray(lv0).reshape(T, -1, 6)
+    rest = (np.abs(lv0[..., :3]).max((1, 2)) < sleep.REST_SPEED) & (np.abs(lv0[..., 3:]).max((1, 2)) < sleep.REST_SPIN)
+    first = next(t for t in range(sleep.REST_STEPS - 1, T) if rest[t - sleep.REST_STEPS + 1 : t + 1].all())
+    asleep = np.asarray(asleep)
+    assert not asleep[: first + 1].any() and asleep[first + 1 :].all()  # from the step after the 12th at rest
+    lq1 = np.asarray(lq1)
+    assert (lq1[first + 1 :] == lq1[first]).all()  # frozen
+    assert np.abs(lq1[first] - np.asarray(lq0)[first]).max() == 0  # asleep from where the awake solve had them
+    assert 10 < first < T - 5  # they spawn in the air, fall and settle
+
+
+def test_a_drone_flying_at_a_landmark_wakes_it_before_contact(pair):
+    awake, sleepy = pair
+    s1 = _settled(sleepy)
+    assert bool(sleepy.env._asleep(s1))
+    # drone 0 sent at landmark 0 (the sphere at x = 1 m resting on the ground), 1.5 m/s, low
+    d = s1.drones
+    d = d.replace(pos=d.pos.at[0].set(jnp.array([0.6, 0.0, 0.06])), vel=d.vel.at[0].set(jnp.array([1.5, 0.0, 0.0])))
+    qpos, qvel = dynamics.drones_to_qpos_qvel(d, s1.data.qpos, s1.data.qvel)
+    s1 = s1.replace(drones=d, data=s1.data.replace(qpos=qpos, qvel=qvel))
+    s0 = s1.replace(sleep=None)  # the same state in the always-awake env
+    push = jnp.zeros((T, A, 4)).at[:, 0].set(0.5)  # drone 0 a little above hover
+    _, (pos0, lq0, _, hit0, _) = _rollout(awake, s0, push)
+    _, (pos1, lq1, _, hit1, asleep) = _rollout(sleepy, s1, push)
+    hit0, asleep = np.asarray(hit0)[:, 0], np.asarray(asleep)
+    assert hit0.any(), "drone 0 never touched the landmark: the test's geometry is off"
+    first_hit = int(np.argmax(hit0))
+    assert asleep[0] and not asleep[first_hit]  # asleep at first, awake on the step of contact
+    woke = int(np.argmin(asleep))
+    np.testing.assert_array_equal(np.asarray(pos1)[:woke], np.asarray(pos0)[:woke])  # free flight until it woke
+    np.testing.assert_array_equal(np.asarray(hit1)[:, 0], hit0)
+    lq0, lq1 = np.asarray(lq0), np.asarray(lq1)
+    assert np.abs(lq0[-1, :3] - lq0[0, :3]).max() > 0.01  # the landmark is pushed ...
+    np.testing.assert_allclose(lq1[-1, :3], lq0[-1, :3], atol=1e-4)  # ... the same way
+    np.testing.assert_allclose(np.asarray(pos1), np.asarray(pos0), atol=1e-4)
+
+
+def test_step_batch_takes_the_branch_of_its_envs_and_equals_vmap_step_in_free_flight(pair):
+    _, e = pair
+    sleepy = e.env
+    s = _settled(e)
+    near = s.drones.replace(pos=s.drones.pos.at[0].set(jnp.array([0.9, 0.0, 0.1])))
+    qpos, qvel = dynamics.drones_to_qpos_qvel(near, s.data.qpos, s.data.qvel)
+    batches = {"all asleep": [s, s, s], "mixed": [s, s.replace(drones=near, data=s.data.replace(qpos=qpos, qvel=qvel)), s], "all awake": [s.replace(sleep=jnp.int32(0))] * 3}
+    acts = jax.random.uniform(jax.random.PRNGKey(1), (3, A, 4), minval=-1, maxval=1)
+    vmapped, batched = jax.jit(jax.vmap(sleepy.step)), jax.jit(sleepy.step_batch)
+    for name, states in batches.items():
+        b = jax.tree.map(lambda *x: jnp.stack(x), *states)
+        assert int(jax.vmap(sleepy._asleep)(b).sum()) == {"all asleep": 3, "mixed": 2, "all awake": 0}[name]
+        want, got = vmapped(b, acts), batched(b, acts)
+        # the state that carries over, but for MJX's derived fields (forces, contacts, ...), which
+        # the drones-only branch leaves stale in the full scene's data and nothing reads, and the
+        # sleeping landmarks' Newton warm start (where a solve starts, not what it converges to)
+        carried = lambda x: (x.replace(data=None), x.data.qpos, x.data.qvel)  # noqa: E731
+        for w, g in zip(jax.tree.leaves(carried(want)), jax.tree.leaves(carried(got))):
+            np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=0, atol=1e-6, err_msg=name)
+
+
+@pytest.mark.parametrize("kwargs", [dict(obs="kin"), dict(landmarks=True, physics="DYN"),
+                                    dict(landmarks=True, backend="jax")])
+def test_sleeping_landmarks_need_landmarks_in_the_solve(kwargs):
+    with pytest.raises(ValueError, match="sleeping_landmarks needs landmarks"):
+        envs.make("flock", 2, "PID", sleeping_landmarks=True, **kwargs)
