@@ -123,7 +123,7 @@ def test_step_batch_equals_vmap_step_in_and_out_of_phase():
     assert int(sb.step[0]) == 5 and bool((sb.frame[0] != s.frame[0]).any())
     # The render sits in a real branch (skipped on hold steps); vmap(step) has none (a select).
     assert "conditional" not in single.lower(s, a[0]).compile().as_text()
-    assert "conditional" in jax.jit(env.step_batch).lower(s, a[0]).compile().as_text()
+    assert "conditional" in batch.lower(s, a[0]).compile().as_text()
 
 
 def test_step_batch_branch_survives_an_outer_named_vmap():
@@ -131,7 +131,8 @@ def test_step_batch_branch_survives_an_outer_named_vmap():
     s = jax.jit(jax.vmap(jax.vmap(env.reset)))(jax.random.split(jax.random.PRNGKey(1), (2, 3)))
     a = jnp.zeros((2, 3, 2, 3))
     fn = jax.vmap(lambda st, ac: env.step_batch(st, ac, "seed"), axis_name="seed")
-    assert "conditional" in jax.jit(fn).lower(s, a).compile().as_text()
-    out = jax.jit(fn)(s, a)
+    compiled = jax.jit(fn).lower(s, a).compile()
+    assert "conditional" in compiled.as_text()
+    out = compiled(s, a)
     ref = jax.jit(jax.vmap(jax.vmap(env.step)))(s, a)
     np.testing.assert_array_equal(np.asarray(out.obs.pixels), np.asarray(ref.obs.pixels))

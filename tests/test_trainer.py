@@ -85,8 +85,10 @@ def test_gradient_routing(variant):
     batch = _batch(variant)
     key = jax.random.PRNGKey(2)
 
-    def grad_of(metric):
-        return jax.grad(lambda p: model.loss(p, phi_old, batch, key)[1][metric])(params)
+    names = ["policy_loss", "entropy", "value_loss"] + (["repr_loss"] if variant in ("trvae", "vae", "ae") else [])
+    # one compiled program for all the gradients (eager, op by op, it takes longer than compiling)
+    grads = jax.jit(lambda p: {n: jax.grad(lambda q, n=n: model.loss(q, phi_old, batch, key)[1][n])(p) for n in names})(params)
+    grad_of = grads.__getitem__
 
     pi, ent, v = _norms(grad_of("policy_loss")), grad_of("entropy"), _norms(grad_of("value_loss"))
     # entropy reaches only the std parameter
@@ -100,10 +102,10 @@ def test_gradient_routing(variant):
         assert pi["encoder"] > 0 and v["encoder"] > 0 and pi["decoder"] == 0 and v["decoder"] == 0
         assert rep["encoder"] > 0 and rep["decoder"] > 0 and rep["actor"] == 0 and rep["critic"] == 0
         if variant != "ae":
-            g_old = jax.grad(lambda q: model.loss(params, q, batch, key)[0])(phi_old)
+            g_old = jax.jit(jax.grad(lambda q: model.loss(params, q, batch, key)[0]))(phi_old)
             assert _norms({"e": g_old})["e"] == 0.0
     if variant == "trvae":  # KL_old = 0 with zero gradient when phi_old = phi (first minibatch)
-        m = model.loss(params, params["encoder"], batch, key)[1]
+        m = jax.jit(lambda p: model.loss(p, p["encoder"], batch, key)[1])(params)
         assert float(m["posterior_loss"]) == pytest.approx(0.0, abs=1e-3)
 
 
