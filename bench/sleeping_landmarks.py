@@ -13,6 +13,7 @@ on (median of 3 calls of one compiled scan) and the compile times.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -33,8 +34,6 @@ def main(argv=None):
     ap.add_argument("--envs", type=int, default=20)
     ap.add_argument("--episodes", type=int, default=2)
     args = ap.parse_args(argv)
-    import json
-
     cfg = config_lib.from_dict(json.load(open(os.path.join(args.run_dir, "config.json")))["config"])
     act = load_policy(args.run_dir)
     e = args.envs

@@ -183,7 +183,7 @@ class MAQCEnv:
         with active contact rows of their own (on the ground, against each other) are solved with
         the landmarks' resting rows in the same Newton solve when another env is awake: they then
         differ at the solver's tolerance. Picking per env under ``vmap`` would run both scenes for
-        every env (docs/physics.md measures why that does not pay)."""
+        every env (docs/benchmarks.md, "Sleeping landmarks", measures why that does not pay)."""
         def batch(physics):
             return lambda: jax.vmap(lambda st, a: self._step(st, a, render=render, physics=physics))(states, actions)
 

@@ -29,12 +29,12 @@ from envs.maqc import rotation as rot
 from envs.maqc.constants import CF2X
 
 REST_SPEED = 1e-3
-"""m/s. Resting landmarks in MJX's soft contacts keep about 1e-6 m/s."""
+"""m/s; far above what landmarks resting in MJX's soft contacts keep (docs/physics.md)."""
 REST_SPIN = 1e-2
-"""rad/s. Resting landmarks keep about 1e-5 rad/s."""
+"""rad/s; likewise."""
 REST_STEPS = 12
-"""Env steps (0.25 s) at rest before the landmarks sleep. After a reset they fall from their
-spawn height and settle within about 15 steps, so they sleep from about step 27 of 242."""
+"""Env steps (0.25 s) at rest before the landmarks sleep; after a reset they first fall from
+their spawn height and settle (docs/physics.md gives when they fall asleep)."""
 WAKE_MARGIN = 0.05
 """m, added to the two bounding radii (see the module docstring)."""
 
