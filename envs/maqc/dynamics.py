@@ -147,6 +147,18 @@ def _exp_map_rotate(q: Array, w: Array, dt: float) -> Array:
     return rot.normalize(rot.quat_mul(dq, q))
 
 
+def free_accelerations(s: DroneState, rpm: Array, c: CF2X, mode: str = "PYB") -> tuple[Array, Array]:
+    """The drones' accelerations without contacts (spec §4.1, §4.3): linear, world [A, 3], and
+    angular, body frame [A, 3] (gyroscopic term and Bullet's damping included)."""
+    d = c.pyb_damping
+    force, torque = pyb_wrench(s, rpm, c, mode)
+    force = force + jnp.asarray([0.0, 0.0, -c.g * c.m], rpm.dtype)
+    r = rot.quat_to_mat(s.quat)
+    acc = force / c.m + _damping(s.vel, d)
+    w_b = rot.mat_t_vec(r, s.ang_vel)
+    return acc, _body_ang_acc(w_b, rot.mat_t_vec(r, torque), c) + _damping(w_b, d)
+
+
 def pyb_step(
     s: DroneState,
     rpm: Array,
@@ -160,13 +172,9 @@ def pyb_step(
     ``contact_force`` (world) and ``contact_torque_b`` (body frame) [A, 3] are generalised
     constraint forces from MJX; without them this is free flight.
     """
-    dt, d = c.dt, c.pyb_damping
-    force, torque = pyb_wrench(s, rpm, c, mode)
-    force = force + jnp.asarray([0.0, 0.0, -c.g * c.m], rpm.dtype)
+    dt = c.dt
     r = rot.quat_to_mat(s.quat)
-    acc = force / c.m + _damping(s.vel, d)
-    w_b = rot.mat_t_vec(r, s.ang_vel)
-    w_dot_b = _body_ang_acc(w_b, rot.mat_t_vec(r, torque), c) + _damping(w_b, d)
+    acc, w_dot_b = free_accelerations(s, rpm, c, mode)
     if contact_force is not None:
         acc = acc + contact_force / c.m
         w_dot_b = w_dot_b + contact_torque_b / jnp.asarray(c.j_diag, rpm.dtype)

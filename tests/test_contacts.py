@@ -1,0 +1,188 @@
+"""backend='jax_contacts' (envs/maqc/contacts.py) against MJX on the same states: the closed-form
+collisions against MJX's collision functions, the contact forces against MJX's converged Newton
+solve, free flight against backend='jax', landing against backend='mjx'."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from test_env import _highest, _touching_states
+
+import envs
+from envs.maqc import contacts, scene
+from envs.maqc import rotation as rot
+from envs.maqc.constants import DRONE
+
+KEY = jax.random.PRNGKey(0)
+A = 4
+
+
+def _bodies(env, data):
+    """MJX data [E] -> (x [E, B, 3], mat [E, B, 3, 3], qvel [E, B, 6]) in contacts.py's
+    coordinates: centre of mass and its velocity, body-frame angular velocity; row 0 the world."""
+    e = data.qpos.shape[0]
+    q = np.asarray(data.qpos).reshape(e, -1, 7)
+    v = np.asarray(data.qvel).reshape(e, -1, 6)
+    mat = np.asarray(rot.quat_to_mat(jnp.asarray(q[..., [4, 5, 6, 3]])))
+    off = np.zeros(q.shape[1:2] + (3,))
+    off[A:] = scene.LANDMARK_COM_OFFSET
+    arm = np.einsum("ebij,bj->ebi", mat, off)
+    x = q[..., :3] + arm
+    lin = v[..., :3] + np.cross(np.einsum("ebij,ebj->ebi", mat, v[..., 3:]), arm)
+    pad = lambda y: np.concatenate([np.zeros_like(y[:, :1]), y], 1)  # noqa: E731
+    eye = np.broadcast_to(np.eye(3), (e, 1, 3, 3))
+    return pad(x), np.concatenate([eye, mat], 1), pad(np.concatenate([lin, v[..., 3:]], -1))
+
+
+def _still_landmarks(data):
+    """The same states with the landmarks not spinning: there MJX's free joint (origin dofs) and
+    contacts.py's centre-of-mass dofs give the same contact-point accelerations exactly (with
+    spin they differ by the omega x (omega x r) term MuJoCo's J qacc leaves out)."""
+    e = data.qvel.shape[0]
+    qvel = data.qvel.reshape(e, -1, 6).at[:, A:, 3:].set(0.0).reshape(e, -1)
+    return data.replace(qvel=qvel)
+
+
+def test_closed_form_collisions_equal_mjx():
+    """Every touching contact (dist < 0) of MJX's collision functions is found, per body pair, at
+    the same distance, point and normal, on states where every kind of pair touches."""
+    from mujoco.mjx._src import collision_driver, smooth
+
+    env = envs.make("flock", A, "PID", obs="kin", landmarks=True)
+    m = env.mjx_model
+    lay = contacts.layout(A, DRONE, landmarks=True)
+    data = _touching_states(env)
+    ref = jax.jit(jax.vmap(_highest(lambda d: collision_driver.collision(
+        m, smooth.crb(m, smooth.com_pos(m, smooth.kinematics(m, d))))._impl.contact)))(data)
+    x, mat, _ = _bodies(env, data)
+    dist, point, frame = jax.jit(jax.vmap(_highest(lambda x, r: contacts.collide(lay, DRONE, x, r))))(x, mat)
+    body = np.asarray(env.mj_model.geom_bodyid)
+    kinds = set()
+    for e in range(data.qpos.shape[0]):
+        mine = {}
+        for c in np.flatnonzero(np.asarray(dist[e]) < 0):
+            mine.setdefault((lay.b1[c], lay.b2[c]), []).append(c)
+        theirs = {}
+        for c in np.flatnonzero(np.asarray(ref.dist[e]) < 0):
+            theirs.setdefault((body[ref.geom1[e, c]], body[ref.geom2[e, c]]), []).append(c)
+        assert mine.keys() == theirs.keys()
+        for pair, idx in theirs.items():
+            kinds.add(tuple(sorted("ground" if b == 0 else "drone" if b <= A else "landmark" for b in pair)))
+            assert len(mine[pair]) == len(idx), pair
+            for c in idx:  # the nearest of ours to each of theirs
+                k = min(mine[pair], key=lambda k: np.abs(np.asarray(point[e, k]) - np.asarray(ref.pos[e, c])).sum())
+                np.testing.assert_allclose(dist[e, k], ref.dist[e, c], atol=2e-6, err_msg=str(pair))
+                np.testing.assert_allclose(point[e, k], ref.pos[e, c], atol=2e-6, err_msg=str(pair))
+                np.testing.assert_allclose(frame[e, k, 0], ref.frame[e, c, 0], atol=2e-6, err_msg=str(pair))
+                np.testing.assert_allclose(np.abs(frame[e, k, 1:] @ ref.frame[e, c, 1:].T), np.eye(2), atol=2e-6)
+    assert kinds == {("drone", "ground"), ("drone", "drone"), ("drone", "landmark"), ("ground", "landmark")}
+
+
+def test_contact_forces_equal_mjx_converged_solve():
+    """The world force and the torque about the centre of mass of every body equal those of
+    MJX's Newton solve run to convergence, on the same states (every pair kind touching)."""
+    from mujoco import mjx
+
+    env = envs.make("flock", A, "PID", obs="kin", landmarks=True, solver_iterations=60, ls_iterations=30,
+                    contact_solve="mjx")
+    env.mj_model.opt.tolerance = 1e-12
+    m = mjx.put_model(env.mj_model, impl="jax")
+    data = _still_landmarks(_touching_states(env))
+    ref = jax.jit(jax.vmap(_highest(lambda d: mjx.forward(m, d))))(data)
+    lay = contacts.layout(A, DRONE, landmarks=True)
+    x, mat, qvel = _bodies(env, data)
+    e = x.shape[0]
+    acc0 = np.zeros_like(qvel)
+    acc0[:, 1 : 1 + A] = np.asarray(ref.qacc_smooth).reshape(e, -1, 6)[:, :A]  # the drones' dofs are MJX's
+    acc0[:, 1 + A :, 2] = -DRONE.g
+
+    def forces(x, mat, qvel, acc0):
+        dist, point, frame = contacts.collide(lay, DRONE, x, mat)
+        rw = contacts.rows(lay, x, mat, qvel, dist, point, frame)
+        return contacts.solve(lay, rw, acc0, 8, 8)[1]
+
+    mine = np.asarray(jax.jit(jax.vmap(_highest(forces)))(x, mat, qvel, acc0))[:, 1:]
+    qf = np.asarray(ref.qfrc_constraint).reshape(e, -1, 6)
+    arm = np.einsum("ebij,bj->ebi", mat[:, 1:], np.concatenate([np.zeros((A, 3)), scene.LANDMARK_COM_OFFSET]))
+    ref_force = qf[..., :3]
+    ref_torque = np.einsum("ebij,ebj->ebi", mat[:, 1:], qf[..., 3:]) - np.cross(arm, ref_force)  # about the CoM
+    my_torque = np.einsum("ebij,ebj->ebi", mat[:, 1:], mine[..., 3:])
+    assert np.abs(ref_force).max() > 1.0  # the contacts push
+    np.testing.assert_allclose(mine[..., :3], ref_force, atol=2e-4 * np.abs(ref_force).max())
+    np.testing.assert_allclose(my_torque, ref_torque, atol=2e-4 * np.abs(ref_torque).max())
+
+
+def test_one_step_solves_an_isolated_pair_exactly(monkeypatch):
+    """Two drones touching each other and nothing else: the block steps with the partner
+    eliminated add up to Newton's step, so one iteration reaches the converged forces (the
+    active rows do not change here); the plain diagonal blocks, each body taking the whole
+    correction, do not."""
+    lay = contacts.layout(2, DRONE, landmarks=False)
+    rng = np.random.default_rng(3)
+    x = np.array([[0, 0, 0], [0.0, 0.0, 1.0], [0.1, 0.03, 1.02]])
+    mat = np.stack([np.eye(3)] + [np.asarray(rot.quat_to_mat(jnp.asarray(rot.quat_from_euler(jnp.asarray(r)))))
+                                  for r in rng.normal(0, 0.5, (2, 3))])
+    qvel = np.concatenate([np.zeros((1, 6)), rng.normal(0, 0.2, (2, 6))])
+    acc0 = np.concatenate([np.zeros((1, 6)), rng.normal(0, 2.0, (2, 6))])
+    qvel[1:, 0] += [0.5, -0.5]  # closing in on each other
+    acc0[1:, 0] += [5.0, -5.0]
+
+    def forces(its):
+        dist, point, frame = contacts.collide(lay, DRONE, jnp.asarray(x), jnp.asarray(mat))
+        assert int(jnp.sum(dist < 0)) == 1
+        rw = contacts.rows(lay, jnp.asarray(x), jnp.asarray(mat), jnp.asarray(qvel), dist, point, frame)
+        return np.asarray(contacts.solve(lay, rw, jnp.asarray(acc0), its, 8)[1])
+
+    with jax.enable_x64(True):
+        ref, one = forces(20), forces(1)
+        assert np.abs(ref).max() > 0.1
+        np.testing.assert_allclose(one, ref, atol=1e-9 * np.abs(ref).max())
+        from envs.maqc.contact_solver import _small_cholesky_solve
+
+        def plain(rw, lay, mass, weight, grad):
+            return -_small_cholesky_solve(contacts._block_hessian(rw, lay, mass, weight), grad[..., None])[..., 0]
+
+        monkeypatch.setattr(contacts, "_direction", plain)
+        assert np.abs(forces(1) - ref).max() > 1e-3 * np.abs(ref).max()
+
+
+def test_free_flight_equals_the_jax_backend_bit_for_bit():
+    """Away from everything no contact row is active, so the step is backend='jax''s."""
+    out = {}
+    for backend in ("jax", "jax_contacts"):
+        env = envs.make("flock", 3, "PID", obs="kin", backend=backend)
+        s = env.reset(KEY)
+        step = jax.jit(env.step)
+        for t in range(30):
+            s = step(s, jnp.full((3, 3), 0.5 if t < 20 else -0.2))
+        out[backend] = s.drones
+    assert float(out["jax"].pos[:, 2].min()) > 0.1  # never near the ground (contact at 0.0125)
+    for a, b in zip(jax.tree.leaves(out["jax"]), jax.tree.leaves(out["jax_contacts"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_landing_and_resting_landmarks_agree_with_mjx():
+    """Motors off from the reset: drones fall 0.1 m and land, the landmarks drop onto the ground
+    and settle; after 1 s the poses agree with backend='mjx' and the drones rest at their
+    half-height, on every step flagged in contact as MJX flags them."""
+    out = {}
+    for backend in ("mjx", "jax_contacts"):
+        env = envs.make("flock", A, "RPM", obs="kin", landmarks=True, backend=backend)
+        s = env.reset(KEY)
+        step = jax.jit(env.step)
+        flags = []
+        for _ in range(48):
+            s = step(s, -jnp.ones((A, 4)))
+            flags.append(np.asarray(s.contact))
+        out[backend] = (np.asarray(s.drones.pos), np.asarray(env.landmark_poses(s)[0]), np.array(flags))
+    (p_ref, l_ref, f_ref), (p, lm, f) = out["mjx"], out["jax_contacts"]
+    np.testing.assert_allclose(p, p_ref, atol=1e-4)
+    np.testing.assert_allclose(p[:, 2], DRONE.collision_h / 2, atol=2e-4)
+    np.testing.assert_allclose(lm, l_ref, atol=1e-4)
+    assert (f == f_ref).mean() > 0.95 and f[-1].all()
+
+
+def test_jax_contacts_refuses_the_cylinder_proxy():
+    with pytest.raises(ValueError, match="jax_contacts.*drone_collision"):
+        envs.make("flock", 2, "PID", obs="kin", backend="jax_contacts", drone_collision="cylinder")
