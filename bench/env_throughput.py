@@ -17,7 +17,9 @@ Cholesky by the solver library), ``landmarks_blocked`` (the same with the hub fa
 block by block, ``BlockPlan.hub_solve="blocked"``), ``landmarks_mjxrows`` (the block solve with
 MJX's own ``make_constraint`` instead of the contact rows built from static bodies),
 ``landmarks_sleep`` (the landmarks with ``sleeping_landmarks``: once they rest and while no drone
-is near, the drones step in the drones-only scene; the untimed warm-up call lets them settle).
+is near, the drones step in the drones-only scene; the untimed warm-up call lets them settle),
+``jax_contacts`` and ``landmarks_jax_contacts`` (no MJX: the contacts in closed form,
+``backend="jax_contacts"``, without and with the landmarks).
 Envs step through ``env.step_batch`` (``vmap(env.step)`` with batch-level branches).
 """
 
@@ -50,6 +52,8 @@ VARIANTS = {
     "landmarks_blocked": dict(landmarks=True, contact_solve="blocks", _hub_solve="blocked"),
     "landmarks_mjxrows": dict(landmarks=True, contact_solve="blocks", _mjx_rows=True),
     "landmarks_sleep": dict(landmarks=True, sleeping_landmarks=True),
+    "jax_contacts": dict(backend="jax_contacts"),
+    "landmarks_jax_contacts": dict(landmarks=True, backend="jax_contacts"),
 }
 
 

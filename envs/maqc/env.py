@@ -16,7 +16,7 @@ from jax import Array
 from mujoco import mjx
 
 from envs.core import Box, EnvState, Observation, zero_stats
-from envs.maqc import camera, contact_solver, control, dynamics, scene, sleep, tasks
+from envs.maqc import camera, contact_solver, contacts, control, dynamics, scene, sleep, tasks
 from envs.maqc import rotation as rot
 from envs.maqc.constants import CF2X, DRONE, PID, PIDGains
 from envs.maqc.options import MAQCConfig, validate
@@ -46,6 +46,10 @@ class MAQCEnv:
         self.dtype = jnp.asarray(1.0).dtype  # float32, or float64 under jax_enable_x64
         self.landmarks = bool(cfg.landmarks) if cfg.landmarks is not None else cfg.obs != "kin"
         self._uses_mjx = cfg.backend == "mjx"
+        self._contacts = None  # contacts.ContactLayout of backend='jax_contacts'
+        if cfg.backend == "jax_contacts":
+            self._contacts = contacts.layout(self.num_agents, drone, landmarks=self.landmarks,
+                                             drone_collision=cfg.drone_collision)
         self.block_plan = None  # contact_solver.BlockPlan with contact_solve='blocks' where it fits
         if self._uses_mjx:
             jac = cfg.jacobian
@@ -82,6 +86,13 @@ class MAQCEnv:
         self._frame_cache: dict[str, np.ndarray] = {}
 
     @property
+    def num_landmarks(self) -> int:
+        """Landmarks in the physics (0 for backend='jax', which has none)."""
+        if self._uses_mjx:
+            return self.scene_info.num_landmarks
+        return self._contacts.num_landmarks if self._contacts is not None else 0
+
+    @property
     def episode_steps(self) -> int:
         """Env steps of one episode (the time limit; episodes never end earlier unless non-finite)."""
         return tasks.episode_steps(self.c)
@@ -116,6 +127,8 @@ class MAQCEnv:
             data = mjx.make_data(self.mjx_model, device=jax.local_devices()[0], impl="jax")
             qpos, qvel = dynamics.drones_to_qpos_qvel(drones, data.qpos, data.qvel)
             data = data.replace(qpos=qpos, qvel=qvel)
+        elif self._contacts is not None:
+            data = contacts.initial_landmarks(self.num_landmarks, dt)
         key, sub = jax.random.split(key)
         frame = self._reset_frame() if self.vision else None
         return EnvState(
@@ -260,10 +273,13 @@ class MAQCEnv:
         no_contact = jnp.zeros((self.num_agents,), bool)
         if cfg.physics == "DYN":
             drones = dynamics.dyn_step(drones, rpm, c)
-            if data is not None:  # DYN never calls stepSimulation: only the drones move
+            if self._uses_mjx:  # DYN never calls stepSimulation: only the drones move
                 qpos, qvel = dynamics.drones_to_qpos_qvel(drones, data.qpos, data.qvel)
                 data = data.replace(qpos=qpos, qvel=qvel)
             return drones, data, no_contact
+        if self._contacts is not None:
+            return contacts.physics_step(self._contacts, c, drones, data, rpm, cfg.physics,
+                                         cfg.solver_iterations, cfg.ls_iterations)
         if data is None:
             return dynamics.pyb_step(drones, rpm, c, cfg.physics), None, no_contact
         data, drones = dynamics.pyb_step_mjx(model, data, drones, rpm, c, cfg.physics, plan)
@@ -365,9 +381,11 @@ class MAQCEnv:
         Body origins are the spawn points moved with the body; ``scene_info.landmark_com_offset``
         gives each centre of mass in the body frame. L = 0 without landmarks.
         """
-        n_l = self.scene_info.num_landmarks if self._uses_mjx else 0
+        n_l = self.num_landmarks
         if n_l == 0:
             return jnp.zeros((0, 3), self.dtype), jnp.zeros((0, 4), self.dtype)
+        if self._contacts is not None:
+            return contacts.landmark_origins(data), data.quat
         q = data.qpos[7 * self.num_agents : 7 * (self.num_agents + n_l)].reshape(n_l, 7)
         return q[:, :3], rot.wxyz_to_xyzw(q[:, 3:])
 
@@ -383,7 +401,7 @@ class MAQCEnv:
                 a = self.num_agents
                 pos = jnp.asarray(self._init_pos, self.dtype)
                 quat = jnp.tile(jnp.asarray([0.0, 0.0, 0.0, 1.0], self.dtype), (a, 1))
-                n_l = self.scene_info.num_landmarks if self._uses_mjx else 0
+                n_l = self.num_landmarks
                 lm_pos = jnp.asarray(scene.LANDMARK_INIT_POS[:n_l], self.dtype)
                 lm_quat = jnp.tile(jnp.asarray([0.0, 0.0, 0.0, 1.0], self.dtype), (n_l, 1))
                 frames = camera.render(pos, quat, lm_pos, lm_quat, self.camera_cfg)  # eager, once

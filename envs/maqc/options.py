@@ -11,7 +11,7 @@ from envs.maqc import control, tasks
 
 PHYSICS_MODES = ("PYB", "DYN", "PYB_GND_DRAG_DW")
 DRONE_COLLISIONS = ("sphere", "cylinder", "none")
-BACKENDS = ("mjx", "jax")
+BACKENDS = ("mjx", "jax", "jax_contacts")
 OBS_TYPES = ("rgbd", "kin")
 CONTACT_SOLVES = ("mjx", "blocks")
 DEPTH_MODES = ("code", "metric")
@@ -41,7 +41,10 @@ class EnvOptions:
     """sigma in 0-255 units: one value for 'shared'; one per agent for 'agent' (paper, N=4:
     (10, 5, 2, 5))."""
     backend: str = "mjx"
-    """'mjx' (contacts resolved by MuJoCo MJX) or 'jax' (free flight only, the spec's integrator)."""
+    """'mjx' (contacts resolved by MuJoCo MJX), 'jax' (free flight only, the spec's integrator) or
+    'jax_contacts' (the spec's integrator with the scene's contacts in closed form and MuJoCo's
+    soft-contact model solved body by body, no MJX: ``contacts.py``; opt-in, docs/physics.md
+    measures it against MJX)."""
     drone_collision: str = "sphere"
     """Drone-drone / drone-landmark proxy: 'sphere', 'cylinder' or 'none' (see scene.py)."""
     landmarks: bool | None = None
@@ -53,7 +56,7 @@ class EnvOptions:
     jacobian: str = "auto"
     """MJX jacobian: 'sparse', 'dense' or 'auto' (sparse on CPU, whose dense path deadlocks)."""
     solver_iterations: int = 2
-    """MJX Newton iterations for contacts (2: as close to a converged solve as 4 are, where
+    """Newton iterations for contacts, MJX's or ``contacts.py``'s (2: as close to a converged solve as 4 are, where
     docs/physics.md measured it; each iteration is a sequence of small kernels, which sets the
     latency of small batches on a GPU)."""
     ls_iterations: int = 4
@@ -118,6 +121,9 @@ def validate(cfg: MAQCConfig) -> None:
     _check_choice("reward_form", cfg.reward_form, tasks.REWARD_FORMS)
     _check_choice("jacobian", cfg.jacobian, ("auto", "sparse", "dense"))
     _check_choice("contact_solve", cfg.contact_solve, CONTACT_SOLVES)
+    if cfg.backend == "jax_contacts" and cfg.drone_collision == "cylinder":
+        raise ValueError("backend='jax_contacts' collides drones as spheres or not at all: drone_collision "
+                         "'sphere' or 'none' (the cylinder-cylinder pair needs MJX: backend='mjx')")
     if not isinstance(cfg.sleeping_landmarks, (bool, np.bool_)):
         raise ValueError(f"sleeping_landmarks must be true or false, got {cfg.sleeping_landmarks!r}")
     if cfg.sleeping_landmarks:
