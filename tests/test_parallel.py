@@ -93,6 +93,7 @@ _SMALL = ["--preset", "cpu-smoke", "--variant", "truestate", "--agents", "2", "-
           "--set", "log.eval_episodes=1", "--set", "log.checkpoint_every=1"]
 
 
+@pytest.mark.slow  # 50-100 s on the 2-core CPU: the fast suite keeps under 25 minutes
 def test_two_processes_train_one_program_and_their_checkpoint_resumes_in_one(multi, tmp_path):
     """jax.distributed on this CPU: 2 processes x 2 forced devices = one 4-device data-parallel
     program (Gloo collectives). It stops by its time limit after the first iteration (both

@@ -63,6 +63,7 @@ def test_landmarks_sleep_on_the_step_the_rule_names_and_drones_keep_their_trajec
     assert 10 < first < T - 5  # they spawn in the air, fall and settle
 
 
+@pytest.mark.slow  # 50-100 s on the 2-core CPU: the fast suite keeps under 25 minutes
 def test_a_drone_flying_at_a_landmark_wakes_it_before_contact(pair):
     awake, sleepy = pair
     s1 = _settled(sleepy)
@@ -89,6 +90,7 @@ def test_a_drone_flying_at_a_landmark_wakes_it_before_contact(pair):
     np.testing.assert_allclose(np.asarray(pos1), np.asarray(pos0), atol=1e-4)
 
 
+@pytest.mark.slow  # 50-100 s on the 2-core CPU: the fast suite keeps under 25 minutes
 def test_step_batch_takes_the_branch_of_its_envs_and_equals_vmap_step_in_free_flight(pair):
     _, e = pair
     sleepy = e.env
