@@ -31,6 +31,21 @@ def test_verify_public_fixtures_float32(fixtures_dir):
     assert rows > 100  # both halves ran their checks
 
 
+def test_verify_physics_with_jax_contacts(fixtures_dir):
+    """backend='jax_contacts' meets the physics fixtures' tolerances and finds PyBullet's first
+    ground contacts at the same physics steps as backend='mjx' does (the same closed-form shape)."""
+    backends = ("mjx", "jax_contacts")
+    procs = [subprocess.Popen([sys.executable, "-m", "envs.maqc.verify", str(fixtures_dir), "--only", "physics_",
+                               "--backend", b], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for b in backends]  # at once: compile-bound and single-threaded
+    first = {}
+    for b, p in zip(backends, procs):
+        out, err = p.communicate(timeout=3000)
+        assert p.returncode == 0 and " 0 failed" in out, out[-4000:] + err[-2000:]
+        first[b] = [line.split("(diffs", 1)[1] for line in out.splitlines() if "first contact step" in line]
+    assert len(first["mjx"]) == 2 and first["jax_contacts"] == first["mjx"]
+
+
 @pytest.mark.slow
 def test_verify_public_fixtures_float64(fixtures_dir):
     r = _verify(fixtures_dir, "--x64")

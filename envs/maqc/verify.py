@@ -136,24 +136,31 @@ def _drone_state(pos, quat, vel, ang_vel, quat_prev, last_rpm, rpy_rates=None):
 def _physics_fns(mode: str, backend: str, n: int, mjx_scene):
     """(rollout, single) for one physics mode: ``rollout(s0, rpms)`` -> (states [T, ...], per-drone
     contact flags [T, A] with MJX contacts), and ``single(states, rpms)``, one physics step from
-    each of a batch of states. ``mjx_scene``: (model, data0, drone geoms), or None (no MJX)."""
+    each of a batch of states. ``mjx_scene``: (model, data0, drone geoms), or None (no MJX);
+    backend="jax_contacts" steps by ``contacts.physics_step`` with the drones-only layout."""
     import jax
     import jax.numpy as jnp
 
-    from envs.maqc import dynamics
+    from envs.maqc import contacts, dynamics
     from envs.maqc.constants import DRONE as c
 
     model, data0, geom_drone = mjx_scene or (None, None, None)
+    layout = contacts.layout(n, c, landmarks=False) if backend == "jax_contacts" else None
 
-    def step(s, rpm, data):
+    def step(s, rpm, data):  # (drones, data, contact flags [A])
+        no_hit = jnp.zeros((n,), bool)
         if mode == "DYN":
-            return dynamics.dyn_step(s, rpm, c), data
+            return dynamics.dyn_step(s, rpm, c), data, no_hit
         if backend == "jax":
-            return dynamics.pyb_step(s, rpm, c, mode), data
+            return dynamics.pyb_step(s, rpm, c, mode), data, no_hit
+        if layout is not None:  # data: the (empty) landmarks
+            return contacts.physics_step(layout, c, s, data, rpm, mode, 2, 4)
         data, s = dynamics.pyb_step_mjx(model, data, s, rpm, c, mode)
-        return s, data
+        return s, data, dynamics.contact_flags(data, geom_drone, n)
 
     def with_data(s):
+        if layout is not None:
+            return contacts.initial_landmarks(0, s.pos.dtype)
         if model is None:
             return None
         qpos, qvel = dynamics.drones_to_qpos_qvel(s, data0.qpos, data0.qvel)
@@ -163,8 +170,7 @@ def _physics_fns(mode: str, backend: str, n: int, mjx_scene):
     def rollout(s, rpms):
         def body(carry, rpm):
             s, data = carry
-            s, data = step(s, rpm, data)
-            hit = jnp.zeros((n,), bool) if data is None else dynamics.contact_flags(data, geom_drone, n)
+            s, data, hit = step(s, rpm, data)
             return (s, data), (s, hit)
 
         return jax.lax.scan(body, (s, with_data(s)), rpms)[1]
@@ -243,7 +249,7 @@ def check_physics(path: str, x64: bool, backend: str) -> list[Row]:
             )
             with jax.default_matmul_precision("highest"):
                 out, hit = rollout(s0, jnp.asarray(f["rpm"][ci], s0.pos.dtype))
-            if mode == "PYB" and mjx_scene is not None and f["PYB_contact"][ci].any():
+            if mode == "PYB" and backend != "jax" and f["PYB_contact"][ci].any():
                 contact_diffs.append(_first(np.asarray(hit), n_steps) - _first(f["PYB_contact"][ci], n_steps))
             stop_flags = f["DYN_ill_conditioned"][ci] if mode == "DYN" else f[f"{mode}_contact"][ci]
             t_end = _first(stop_flags, n_steps)
@@ -393,7 +399,7 @@ def _teacher_forced(f, ci: int, fns, t_end: int, layer: str, errs: dict) -> tupl
     states = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_steps,) + x.shape), base)
     ctrl = control.PIDState(*(jnp.asarray(ctrl9[..., 3 * i:3 * i + 3], dt) for i in range(3)))
     data = states.data
-    if data is not None:
+    if env.cfg.backend == "mjx":  # MJX's data mirrors the drones (jax_contacts' holds only landmarks)
         qpos, qvel = jax.vmap(dynamics.drones_to_qpos_qvel)(drones, data.qpos, data.qvel)
         data = data.replace(qpos=qpos, qvel=qvel)
     states = states.replace(drones=drones, ctrl=ctrl, data=data, step=jnp.asarray(t, jnp.int32))
@@ -637,7 +643,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m envs.maqc.verify", description=__doc__.splitlines()[0])
     ap.add_argument("directory", help="folder of fixture .npz files (e.g. ../shared/fixtures/maqc)")
     ap.add_argument("--x64", action="store_true", help="run the port in float64 (float64 tolerances)")
-    ap.add_argument("--backend", default="mjx", choices=("mjx", "jax"), help="physics backend")
+    ap.add_argument("--backend", default="mjx", choices=("mjx", "jax", "jax_contacts"), help="physics backend")
     ap.add_argument("--only", default=None, help="regex: only fixture files whose name matches")
     args = ap.parse_args(argv)
     if not os.path.isdir(args.directory):
