@@ -102,7 +102,7 @@ def layout(num_agents: int, c: CF2X, *, landmarks: bool, drone_collision: str = 
     if spheres:
         pairs += [(geom(f"drone{i}_proxy"), geom(f"drone{j}_proxy"), 1) for i in range(a) for j in range(i + 1, a)]
         pairs += [(geom(f"drone{i}_proxy"), geom(name), 1) for i in range(a) for name in LANDMARK_NAMES[:n_l]]
-    pairs += [(ground, geom(name), 4 if name == "cube_small" else 1) for name in LANDMARK_NAMES[:n_l]]
+    pairs += [(ground, geom(name), 4 if scene.LANDMARK_TYPE[name] == "box" else 1) for name in LANDMARK_NAMES[:n_l]]
     g1 = np.array([p[0] for p in pairs for _ in range(p[2])])
     g2 = np.array([p[1] for p in pairs for _ in range(p[2])])
     b1, b2 = m.geom_bodyid[g1].astype(np.int64), m.geom_bodyid[g2].astype(np.int64)
@@ -236,8 +236,6 @@ def plane_box(pos: Array, mat: Array, half: Array) -> tuple[Array, Array]:
     return dist, points - 0.5 * dist[:, None] * jnp.asarray([0.0, 0.0, 1.0], pos.dtype)
 
 
-_LANDMARK_SIZE = {"sphere_small": 0.03, "duck_vhacd": 0.0175, "teddy_vhacd": 0.0266}
-_CUBE_HALF = 0.025
 
 
 def collide(lay: ContactLayout, c: CF2X, x: Array, mat: Array) -> tuple[Array, Array, Array]:
@@ -247,6 +245,7 @@ def collide(lay: ContactLayout, c: CF2X, x: Array, mat: Array) -> tuple[Array, A
     world); every collision geom sits at its body's centre of mass.
     """
     a, n_l = lay.num_agents, lay.num_landmarks
+    size = scene.LANDMARK_SIZE
     dists, points, normals = [], [], []
     up = jnp.asarray([0.0, 0.0, 1.0], x.dtype)
     d, p = plane_cylinder(x[1 : 1 + a], mat[1 : 1 + a], c.collision_r, c.collision_h / 2)
@@ -261,18 +260,18 @@ def collide(lay: ContactLayout, c: CF2X, x: Array, mat: Array) -> tuple[Array, A
         for k in range(a):
             for li, name in enumerate(lm):
                 body = 1 + a + li
-                if name == "cube_small":
-                    d, p, n = sphere_box(x[1 + k], c.collision_r, x[body], mat[body], jnp.full(3, _CUBE_HALF, x.dtype))
+                if scene.LANDMARK_TYPE[name] == "box":
+                    d, p, n = sphere_box(x[1 + k], c.collision_r, x[body], mat[body], jnp.asarray(size[name], x.dtype))
                 else:
-                    d, p, n = sphere_sphere(x[1 + k], c.collision_r, x[body], _LANDMARK_SIZE[name])
+                    d, p, n = sphere_sphere(x[1 + k], c.collision_r, x[body], size[name][0])
                 dists.append(d[None]), points.append(p[None]), normals.append(n[None])
     for li, name in enumerate(lm):
         body = 1 + a + li
-        if name == "cube_small":
-            d, p = plane_box(x[body], mat[body], jnp.full(3, _CUBE_HALF, x.dtype))
+        if scene.LANDMARK_TYPE[name] == "box":
+            d, p = plane_box(x[body], mat[body], jnp.asarray(size[name], x.dtype))
             dists.append(d), points.append(p), normals.append(jnp.broadcast_to(up, (4, 3)))
         else:
-            r = _LANDMARK_SIZE[name]
+            r = size[name][0]
             d = x[body, 2] - r
             dists.append(d[None])
             points.append((x[body] - up * (r + 0.5 * d))[None])

@@ -34,6 +34,9 @@ _LANDMARK_GEOMS = {
     "teddy_vhacd": ("sphere", "0.0266", (0.07, 0.05, 0.03)),
 }
 LANDMARK_MASS = 0.1  # kg (spec §4.4)
+# Proxy sizes as MuJoCo reads them: a sphere's radius, a box's half-extents
+LANDMARK_SIZE = {name: np.array(size.split(), float) for name, (_, size, _) in _LANDMARK_GEOMS.items()}
+LANDMARK_TYPE = {name: gtype for name, (gtype, _, _) in _LANDMARK_GEOMS.items()}  # "sphere" or "box"
 LANDMARK_COM_OFFSET = np.array([_LANDMARK_GEOMS[n][2] for n in LANDMARK_NAMES])  # body frame [4, 3]
 # Radius of a sphere about each proxy's centre that holds it (sphere: its radius; box: its
 # half-diagonal), for the wake test of sleeping landmarks (sleep.py) [4]
