@@ -47,7 +47,7 @@ class EnvState:
 
     drones: Any  # maqc.dynamics.DroneState
     ctrl: Any  # maqc.control.PIDState (zeros for RPM/DYN)
-    data: Any  # mjx.Data of the scene (None for backend="jax")
+    data: Any  # mjx.Data of the scene; maqc.contacts.Landmarks for backend="jax_contacts"; None for "jax"
     obs: Observation
     reward: Array  # f32[A] team reward, given to every agent
     agent_reward: Array  # f32[A] each agent's own reward term
