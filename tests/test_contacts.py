@@ -163,8 +163,8 @@ def test_free_flight_equals_the_jax_backend_bit_for_bit():
 
 def test_landing_and_resting_landmarks_agree_with_mjx():
     """Motors off from the reset: drones fall 0.1 m and land, the landmarks drop onto the ground
-    and settle; after 1 s the poses agree with backend='mjx' and the drones rest at their
-    half-height, on every step flagged in contact as MJX flags them."""
+    and settle; after 1 s the poses agree with backend='mjx', the drones rest at their half-height
+    and touch the ground, and the contact flags agree with MJX's on more than 95 % of the steps."""
     out = {}
     for backend in ("mjx", "jax_contacts"):
         env = envs.make("flock", A, "RPM", obs="kin", landmarks=True, backend=backend)

@@ -44,9 +44,10 @@ import numpy as np
 from flax import struct
 from jax import Array
 
+from envs.maqc import dynamics, scene
 from envs.maqc import rotation as rot
-from envs.maqc import scene
 from envs.maqc.constants import CF2X, LANDMARK_INIT_POS, LANDMARK_NAMES
+from envs.maqc.contact_solver import _small_cholesky_solve
 
 _SKIN = 1e-3  # m: MJX's plane_convex keeps the box corners within this of the deepest one
 _BOX_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
@@ -390,8 +391,6 @@ def _direction(rw: Rows, lay: ContactLayout, mass: Array, weight: Array, grad: A
     eliminated one by one (exact while they do not touch each other); the line search keeps
     every step a descent.
     """
-    from envs.maqc.contact_solver import _small_cholesky_solve
-
     n_b = lay.num_bodies
     hess = _block_hessian(rw, lay, mass, weight)
     eye = jnp.broadcast_to(jnp.eye(6, dtype=mass.dtype), (n_b, 6, 6))
@@ -494,10 +493,9 @@ def physics_step(lay: ContactLayout, c: CF2X, drones, lms: Landmarks, rpm: Array
 
     The drones advance by the spec's integrator (``dynamics.pyb_step``) with the contact forces
     added, as ``dynamics.pyb_step_mjx`` adds MJX's; the landmarks by MuJoCo's semi-implicit
-    Euler (velocity first, then the pose with the new velocity).
+    Euler (velocity first, then the pose with the new velocity; the orientation by the drones'
+    exponential map, ``dynamics._exp_map_rotate``).
     """
-    from envs.maqc import dynamics
-
     ft = drones.pos.dtype
     a, n_l = lay.num_agents, lay.num_landmarks
     eye = jnp.eye(3, dtype=ft)[None]
@@ -520,15 +518,7 @@ def physics_step(lay: ContactLayout, c: CF2X, drones, lms: Landmarks, rpm: Array
     acc_l = acc[1 + a :]
     vel = lms.vel + c.dt * acc_l[:, :3]
     ang_vel_b = lms.ang_vel_b + c.dt * acc_l[:, 3:]
-    lms = Landmarks(pos=lms.pos + c.dt * vel, quat=_integrate_quat(lms.quat, rot.mat_vec(r_l, ang_vel_b), c.dt),
+    lms = Landmarks(pos=lms.pos + c.dt * vel, quat=dynamics._exp_map_rotate(lms.quat, rot.mat_vec(r_l, ang_vel_b), c.dt),
                     vel=vel, ang_vel_b=ang_vel_b)
     return drones, lms, contact_flags(lay, dist)
 
-
-def _integrate_quat(q: Array, w: Array, dt: float) -> Array:
-    """q <- exp(w dt / 2) (x) q for world angular velocities w [L, 3] (MuJoCo's exact exp map)."""
-    theta = jnp.sqrt(jnp.sum(w * w, -1, keepdims=True))
-    axis = w / jnp.where(theta > 0, theta, 1.0)
-    half = 0.5 * theta * dt
-    dq = jnp.concatenate([axis * jnp.sin(half), jnp.cos(half)], -1)
-    return rot.normalize(rot.quat_mul(dq, q))
