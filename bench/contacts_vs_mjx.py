@@ -4,6 +4,7 @@ flag a drone in contact on the same steps.
 
     python bench/contacts_vs_mjx.py                # float32, the env's 2 x 4 iterations
     python bench/contacts_vs_mjx.py --iterations 4 --ls-iterations 8
+    python bench/contacts_vs_mjx.py --mjx-iterations 30 --mjx-ls-iterations 20   # against MJX converged
 
 Scenes (4 drones; the landmarks only in ``push``):
 
@@ -88,14 +89,19 @@ def main(argv=None):
     ap.add_argument("--scenes", default="landing,bump,push,crash")
     ap.add_argument("--iterations", type=int, default=None, help="jax_contacts' Newton iterations (env default)")
     ap.add_argument("--ls-iterations", type=int, default=None)
+    ap.add_argument("--mjx-iterations", type=int, default=None,
+                    help="MJX's Newton iterations (env default; e.g. 30, with --mjx-ls-iterations 20: converged)")
+    ap.add_argument("--mjx-ls-iterations", type=int, default=None)
     args = ap.parse_args(argv)
+    ref = {k: v for k, v in dict(solver_iterations=args.mjx_iterations,
+                                 ls_iterations=args.mjx_ls_iterations).items() if v}
     mine = {k: v for k, v in dict(solver_iterations=args.iterations, ls_iterations=args.ls_iterations).items() if v}
-    print(f"# {jax.devices()[0].platform}, float32; jax_contacts {mine or 'env defaults'}; mjx env defaults")
+    print(f"# {jax.devices()[0].platform}, float32; jax_contacts {mine or 'env defaults'}; mjx {ref or 'env defaults'}")
     print("| scene | drones apart, 0.25 / 1 / 2 s (m) | landmarks apart (m) | contact flags equal | drone moved (m) |")
     print("| --- | --- | --- | ---: | ---: |")
     for name in args.scenes.split(","):
         out = {}
-        for backend, opts in (("mjx", {}), ("jax_contacts", mine)):
+        for backend, opts in (("mjx", ref), ("jax_contacts", mine)):
             env, s, act = scene(name, backend, opts)
             out[backend] = rollout(env, s, act)
         (p0, l0, f0), (p1, l1, f1) = out["mjx"], out["jax_contacts"]
