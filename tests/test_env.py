@@ -307,6 +307,36 @@ def test_block_contact_solve_matches_mjx_forward():
     assert active > 0  # contacts were being solved
 
 
+def test_fixed_newton_loop_gives_the_while_loops_iterates_with_no_unbounded_loop():
+    """solver_loop='fixed' runs the block solve's Newton loop as a scan that masks converged envs:
+    a batch of crashing drones among resting landmarks steps bit for bit as with MJX's
+    while_loop, and the compiled batch step holds no loop without a known trip count (the
+    while_loop's predicate is what a GPU reads back to the host each iteration)."""
+    import re
+
+    out, loops = {}, {}
+    for loop in ("while", "fixed"):
+        env = envs.make("flock", 4, "RPM", obs="kin", landmarks=True, solver_loop=loop)
+        s = jax.vmap(env.reset)(jax.random.split(KEY, 4))
+        act = jax.random.uniform(jax.random.PRNGKey(3), (40, 4, 4, 4), minval=-1.0, maxval=1.0)
+
+        def body(s, a, env=env):
+            s = env.step_batch(s, a)
+            return s, (s.drones.pos, s.data.qpos, s.contact)
+
+        run = jax.jit(lambda s, a, body=body: jax.lax.scan(body, s, a)[1])
+        out[loop] = [np.asarray(x) for x in run(s, act)]
+        hlo = jax.jit(env.step_batch).lower(s, act[0]).compile().as_text()
+        whiles = [ln for ln in hlo.splitlines() if re.search(r"= .*? while\(", ln)]
+        loops[loop] = sum("known_trip_count" not in ln for ln in whiles)
+    assert out["while"][2].any()  # drones touched the ground
+    for a, b in zip(out["while"], out["fixed"]):
+        np.testing.assert_array_equal(a, b)
+    assert loops == {"while": 1, "fixed": 0}
+    with pytest.raises(ValueError, match="solver_loop='fixed'.*landmarks"):
+        envs.make("flock", 4, "RPM", obs="kin", solver_loop="fixed")
+
+
 def _touching_states(env, num_envs=8):
     """Vision-scene states where every kind of contact pair touches: the landmarks sink 1.5 cm into
     the ground, drone 0 sits in the sphere landmark, drone 1 on the cube, drone 2 lies tilted on

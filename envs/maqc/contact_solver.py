@@ -37,6 +37,7 @@ from mujoco.mjx._src import solver as mjx_solver
 from mujoco.mjx._src.types import ConeType, DisableBit, SolverType
 
 HUB_SOLVES = ("library", "blocked")  # the hub's Cholesky: cuSOLVER / LAPACK, or by 6 x 6 blocks
+NEWTON_LOOPS = ("while", "fixed")  # MJX's loop, stopping when every env converged; or a fixed count
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,10 +51,17 @@ class BlockPlan:
     # only constraint rows are condim-3 pyramidal contacts: then ``contact_constraint`` builds
     # them; None: MJX's ``make_constraint``
     contact_bodies: tuple[tuple[int, int], ...] | None = None
+    # "while": MJX's while_loop, which stops once every env of a batch has converged (under vmap
+    # the GPU hands the loop predicate to the host after each iteration); "fixed": always
+    # ``opt.iterations`` iterations, each env keeping its values once it has converged (the
+    # same iterates, with no device-to-host read in the step)
+    newton_loop: str = "while"
 
     def __post_init__(self):
         if self.hub_solve not in HUB_SOLVES:
             raise ValueError(f"hub_solve={self.hub_solve!r} is not valid; allowed values: {HUB_SOLVES}")
+        if self.newton_loop not in NEWTON_LOOPS:
+            raise ValueError(f"newton_loop={self.newton_loop!r} is not valid; allowed values: {NEWTON_LOOPS}")
 
 
 def plan_for(mj_model: mujoco.MjModel, hub_bodies: int) -> BlockPlan | None:
@@ -259,6 +267,12 @@ def solve(m, d, plan: BlockPlan):
     ctx = _gradient(d, ctx)
     if m.opt.iterations == 1:
         ctx = body(ctx)
+    elif plan.newton_loop == "fixed":  # what vmap makes of the while_loop, with a known trip count
+        def masked(ctx, _):
+            go = cond(ctx)
+            return jax.tree.map(lambda new, old: jnp.where(go, new, old), body(ctx), ctx), None
+
+        ctx, _ = jax.lax.scan(masked, ctx, None, length=m.opt.iterations)
     else:
         ctx = jax.lax.while_loop(cond, body, ctx)
     return d.tree_replace({"qfrc_constraint": ctx.qfrc_constraint, "qacc": ctx.qacc, "_impl.efc_force": ctx.efc_force})

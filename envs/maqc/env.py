@@ -7,6 +7,7 @@ construction and closed over, so nothing branches on a mode at run time.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, NamedTuple
 
 import jax
@@ -70,6 +71,10 @@ class MAQCEnv:
             self._geom_drone = jnp.asarray(self.scene_info.geom_drone)
             if cfg.contact_solve == "blocks":
                 self.block_plan = contact_solver.plan_for(self.mj_model, self.num_agents)
+                if self.block_plan is not None:
+                    self.block_plan = dataclasses.replace(self.block_plan, newton_loop=cfg.solver_loop)
+                elif cfg.solver_loop != "while":
+                    raise ValueError(f"solver_loop={cfg.solver_loop!r}: this scene does not fit the block solve")
         self._sleep = None  # the drones-only scene of sleeping landmarks (sleep.py)
         if cfg.sleeping_landmarks:
             mj_small, info_small = scene.build_model(

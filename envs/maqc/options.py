@@ -14,6 +14,7 @@ DRONE_COLLISIONS = ("sphere", "cylinder", "none")
 BACKENDS = ("mjx", "jax", "jax_contacts")
 OBS_TYPES = ("rgbd", "kin")
 CONTACT_SOLVES = ("mjx", "blocks")
+SOLVER_LOOPS = ("while", "fixed")  # contact_solver.NEWTON_LOOPS
 DEPTH_MODES = ("code", "metric")
 NOISE_MODES = ("none", "shared", "agent")
 
@@ -67,6 +68,12 @@ class EnvOptions:
     the same solution up to float32 rounding); 'mjx': ``mjx.forward`` as is. 'blocks' is the
     default because it measured faster with landmarks (docs/physics.md, docs/benchmarks.md).
     Without landmarks both are ``mjx.forward``."""
+    solver_loop: str = "while"
+    """The block solve's Newton loop: 'while' (MJX's: it stops once every env of the batch has
+    converged, which on a GPU reads the loop's predicate back to the host after every iteration)
+    or 'fixed' (always ``solver_iterations`` iterations, each env keeping its values once
+    converged: the same iterates, with no device-to-host read in the step). Needs the block
+    solve: landmarks loaded and ``contact_solve='blocks'``."""
     sleeping_landmarks: bool = False
     """Speed option (the original never lets a landmark sleep): landmarks at rest with no drone
     near leave the solve, frozen, and the drones step with the drones-only model until a drone
@@ -121,6 +128,14 @@ def validate(cfg: MAQCConfig) -> None:
     _check_choice("reward_form", cfg.reward_form, tasks.REWARD_FORMS)
     _check_choice("jacobian", cfg.jacobian, ("auto", "sparse", "dense"))
     _check_choice("contact_solve", cfg.contact_solve, CONTACT_SOLVES)
+    _check_choice("solver_loop", cfg.solver_loop, SOLVER_LOOPS)
+    if cfg.solver_loop == "fixed":
+        has_landmarks = cfg.landmarks if cfg.landmarks is not None else cfg.obs != "kin"
+        if not has_landmarks or cfg.backend != "mjx" or cfg.contact_solve != "blocks" or cfg.sleeping_landmarks:
+            raise ValueError("solver_loop='fixed' runs in the block contact solve: it needs landmarks loaded "
+                             "(obs='rgbd' or landmarks=True), backend='mjx' and contact_solve='blocks', and "
+                             "no sleeping_landmarks: without landmarks (and in the sleeping envs' drones-only "
+                             "scene) MJX's own solve runs, with its while_loop")
     if cfg.backend == "jax_contacts" and cfg.drone_collision == "cylinder":
         raise ValueError("backend='jax_contacts' collides drones as spheres or not at all: drone_collision "
                          "'sphere' or 'none' (the cylinder-cylinder pair needs MJX: backend='mjx')")
