@@ -86,7 +86,8 @@ def instrument_mjx():
 # instrument_mjx adds the names it wraps.
 SCOPES = {"action_layer", "physics", "camera", "primary_drones", "primary_landmarks", "shadows",
           "forward", "fwd_position", "fwd_velocity", "fwd_actuation", "fwd_acceleration", "solve", "euler",
-          "sensor_pos", "sensor_vel", "sensor_acc"}
+          "sensor_pos", "sensor_vel", "sensor_acc",
+          "collide", "rows", "direction", "linesearch"}  # the last four: backend="jax_contacts" (contacts.py)
 
 
 def op_names(hlo_text):

@@ -440,7 +440,8 @@ def solve(lay: ContactLayout, rw: Rows, acc0: Array, iterations: int, ls_iterati
     def step(acc, _):
         jar = _jac_times(rw, lay, acc) - rw.aref
         grad = mass * (acc - acc0) - _jac_t(rw, lay, forces(jar))
-        p = _direction(rw, lay, mass, rw.d * (jar < 0), grad) * world
+        with jax.named_scope("direction"):
+            p = _direction(rw, lay, mass, rw.d * (jar < 0), grad) * world
         jp = _jac_times(rw, lay, p)
         p_m_p = g_body.T @ jnp.sum(mass * p * p, -1)  # [groups]
         p_m_g = g_body.T @ jnp.sum(mass * p * (acc - acc0), -1)
@@ -466,7 +467,8 @@ def solve(lay: ContactLayout, rw: Rows, acc0: Array, iterations: int, ls_iterati
             return (lo, hi, jnp.where(inside, nxt, jnp.where(jnp.isfinite(hi), 0.5 * (lo + hi), 2 * alpha))), None
 
         ones = jnp.ones((n_b,), acc0.dtype)
-        (lo, _, alpha), _ = jax.lax.scan(ls, (0 * ones, jnp.inf * ones, ones), None, length=ls_iterations)
+        with jax.named_scope("linesearch"):
+            (lo, _, alpha), _ = jax.lax.scan(ls, (0 * ones, jnp.inf * ones, ones), None, length=ls_iterations)
         # per group the best of: the last iterate, the bracket's lower end, no step
         cand = jnp.stack([0 * ones, lo, alpha])  # [3, groups]
         costs = jax.vmap(cost)(cand)
@@ -510,9 +512,12 @@ def physics_step(lay: ContactLayout, c: CF2X, drones, lms: Landmarks, rpm: Array
     gravity = jnp.asarray([0.0, 0.0, -c.g, 0.0, 0.0, 0.0], ft)
     acc0 = jnp.concatenate([jnp.zeros((1, 6), ft), jnp.concatenate([acc_d, w_dot_b], -1),
                             jnp.broadcast_to(gravity, (n_l, 6))])
-    dist, point, frame = collide(lay, c, x, mat)
-    rw = rows(lay, x, mat, qvel, dist, point, frame)
-    acc, qfrc = solve(lay, rw, acc0, iterations, ls_iterations)
+    with jax.named_scope("collide"):
+        dist, point, frame = collide(lay, c, x, mat)
+    with jax.named_scope("rows"):
+        rw = rows(lay, x, mat, qvel, dist, point, frame)
+    with jax.named_scope("solve"):
+        acc, qfrc = solve(lay, rw, acc0, iterations, ls_iterations)
     drones = dynamics.pyb_step(drones, rpm, c, mode, contact_force=qfrc[1 : 1 + a, :3],
                                contact_torque_b=qfrc[1 : 1 + a, 3:])
     acc_l = acc[1 + a :]
