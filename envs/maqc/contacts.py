@@ -254,29 +254,41 @@ def collide(lay: ContactLayout, c: CF2X, x: Array, mat: Array) -> tuple[Array, A
     points.append(p.reshape(-1, 3))
     normals.append(jnp.broadcast_to(up, (3 * a, 3)))
     lm = list(LANDMARK_NAMES[:n_l])
+    is_box = np.array([scene.LANDMARK_TYPE[name] == "box" for name in lm], bool)
+    balls, boxes = np.flatnonzero(~is_box), np.flatnonzero(is_box)  # landmark indices (static)
+    ball_r = np.array([size[lm[li]][0] for li in balls], np.float64)
     if lay.drone_spheres:
         i, j = np.triu_indices(a, 1)
         d, p, n = sphere_sphere(x[1 + i], c.collision_r, x[1 + j], c.collision_r)
         dists.append(d), points.append(p), normals.append(n)
-        for k in range(a):
-            for li, name in enumerate(lm):
-                body = 1 + a + li
-                if scene.LANDMARK_TYPE[name] == "box":
-                    d, p, n = sphere_box(x[1 + k], c.collision_r, x[body], mat[body], jnp.asarray(size[name], x.dtype))
-                else:
-                    d, p, n = sphere_sphere(x[1 + k], c.collision_r, x[body], size[name][0])
-                dists.append(d[None]), points.append(p[None]), normals.append(n[None])
-    for li, name in enumerate(lm):
-        body = 1 + a + li
-        if scene.LANDMARK_TYPE[name] == "box":
-            d, p = plane_box(x[body], mat[body], jnp.asarray(size[name], x.dtype))
-            dists.append(d), points.append(p), normals.append(jnp.broadcast_to(up, (4, 3)))
-        else:
-            r = size[name][0]
-            d = x[body, 2] - r
-            dists.append(d[None])
-            points.append((x[body] - up * (r + 0.5 * d))[None])
-            normals.append(up[None])
+        # drone k against landmark l, for all pairs at once, then in the layout's order (k, then l)
+        parts = []
+        if balls.size:
+            k, li = (v.reshape(-1) for v in np.meshgrid(np.arange(a), balls, indexing="ij"))
+            r = np.broadcast_to(ball_r, (a, balls.size)).reshape(-1)
+            parts.append((k, li, sphere_sphere(x[1 + k], c.collision_r, x[1 + a + li], jnp.asarray(r, x.dtype))))
+        for li in boxes:
+            k = np.arange(a)
+            parts.append((k, np.full(a, li), sphere_box(x[1 + k], c.collision_r, x[1 + a + li], mat[1 + a + li],
+                                                        jnp.asarray(size[lm[li]], x.dtype))))
+        if parts:
+            keys = np.concatenate([k * n_l + li for k, li, _ in parts])
+            order = np.argsort(keys, kind="stable")
+            for q, out in enumerate((dists, points, normals)):
+                out.append(jnp.concatenate([r[q] for _, _, r in parts])[order])
+    # each landmark on the ground, in landmark order: a sphere's one point, the cube's four
+    parts = []
+    if balls.size:
+        d = x[1 + a + balls, 2] - jnp.asarray(ball_r, x.dtype)
+        p = x[1 + a + balls] - up * (jnp.asarray(ball_r, x.dtype) + 0.5 * d)[:, None]
+        parts.append((balls, (d, p, jnp.broadcast_to(up, (balls.size, 3)))))
+    for li in boxes:
+        d, p = plane_box(x[1 + a + li], mat[1 + a + li], jnp.asarray(size[lm[li]], x.dtype))
+        parts.append((np.full(4, li), (d, p, jnp.broadcast_to(up, (4, 3)))))
+    if parts:
+        order = np.argsort(np.concatenate([li for li, _ in parts]), kind="stable")
+        for q, out in enumerate((dists, points, normals)):
+            out.append(jnp.concatenate([r[q] for _, r in parts])[order])
     return jnp.concatenate(dists), jnp.concatenate(points), make_frame(jnp.concatenate(normals))
 
 
