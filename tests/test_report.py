@@ -9,16 +9,20 @@ import pytest
 from trvae_jax import config, report
 
 
-def _fake_run(tmp_path, **over):
-    cfg = config.make_config("paper", variant="truestate", num_seeds=2, total_steps=100_000, **over)
+def _fake_run(tmp_path, variant="truestate", posterior=None, **over):
+    """A 2-seed run: training returns -i and -2i at iteration i (seed 1 misses the last), evals
+    every 5th; ``posterior``: the posterior loss logged as posterior / i."""
+    cfg = config.make_config("paper", variant=variant, num_seeds=2, total_steps=100_000, **over)
     d = tmp_path / "run"
-    d.mkdir()
+    d.mkdir(parents=True)
     (d / "config.json").write_text(json.dumps({"config": config.to_dict(cfg), "versions": {"git": "abc1234", "device": "H100"}}))
     rows = []
     for i in range(1, 26):  # 25 iterations of 4000 steps: the last 10 % are steps >= 90,000 (iterations 23-25)
         steps = 4000 * i
         rows.append({"iteration": i, "env_steps": steps, "wall_s": 2.0 * i,
                      "train/episode_return_seeds": [-float(i), None if i == 25 else -2.0 * i]})
+        if posterior is not None:
+            rows[-1]["train/posterior_loss"] = posterior / i
         if i % 5 == 0:
             rows.append({"iteration": i, "env_steps": steps, "eval/return_seeds": [-10.0 * i, -20.0 * i]})
     (d / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
@@ -64,3 +68,33 @@ def test_table1_layout_picks_the_reproduction_setting_and_says_what_is_missing(t
     # without the fresh-controller run, the paper-preset one fills the entry
     only = [line for line in report.render_table1(carry).splitlines() if line.startswith("| flock-PID-n4 | ours |")][0]
     assert "| -35.5 ± 11.5 (2) |" in only
+
+
+def test_figure_data_wall_clock_posterior_and_beta2(tmp_path):
+    """Fig. 1, 4 and 17's data from the summaries, against the fake runs' closed forms."""
+    ts = report.summarize_run(str(_fake_run(tmp_path / "ts")))
+    wall = report.wall_clock_curves(ts)
+    (key, (minutes, mean, std, n)), = wall.items()
+    assert key == ("flock-PID-n4", "truestate", "H100") and n == 2
+    np.testing.assert_allclose(minutes, 2.0 * np.arange(1, 26) / 60)  # wall_s = 2 i
+    np.testing.assert_allclose(mean[:24], -1.5 * np.arange(1, 25))  # seeds -i and -2i
+    np.testing.assert_allclose(std[:24], 0.5 * np.arange(1, 25))
+    assert mean[24] == -25.0  # seed 1 has no episode there
+    runs = {b: report.summarize_run(str(_fake_run(tmp_path / str(b), "trvae", posterior=100.0 * (1 + k),
+                                                  repr={"beta2": b})))
+            for k, b in enumerate((1e-6, 1e-4))}
+    post = report.posterior_curves(ts + runs[1e-6] + runs[1e-4])
+    assert set(post) == {("flock-PID-n4", "trvae"), ("flock-PID-n4", "trvae[repr.beta2=0.0001]")}
+    x, m, n = post[("flock-PID-n4", "trvae[repr.beta2=0.0001]")]
+    np.testing.assert_allclose(m, 200.0 / (x / 4000), atol=5e-5)  # summaries keep 4 decimals
+    assert n == 2
+    for s in runs[1e-4]:  # another final return for the beta2 = 1e-4 point
+        s["final_train_return"] -= 10.0
+    (setting, pts), = report.beta2_points(ts + runs[1e-6] + runs[1e-4]).items()
+    assert setting == ("flock-PID-n4", "trvae")
+    (b0, m0, s0, n0), (b1, m1, s1, n1) = pts
+    assert (b0, b1, n0, n1) == (1e-6, 1e-4, 2, 2)
+    assert m0 == pytest.approx(-35.5) and s0 == pytest.approx(11.5)  # seeds -24, -47 (last 10 %)
+    assert m1 == pytest.approx(-45.5) and s1 == pytest.approx(11.5)
+    figs = report.plot_extra(ts + runs[1e-6] + runs[1e-4], str(tmp_path))
+    assert sorted(p.rsplit("_", 1)[-1] for p in figs) == ["beta2.png", "posterior.png", "wall.png"]

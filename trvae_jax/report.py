@@ -246,6 +246,107 @@ def plot_cells(summaries: list[dict], out_dir: str) -> list[str]:
     return paths
 
 
+def _mean_band(curves: list[dict], xkey: str, ykey: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Seed mean and std of curves on the union of their x values (each interpolated, NaN outside
+    its own range)."""
+    grid = np.array(sorted({x for c in curves for x in c[xkey]}), float)
+    ys = np.array([np.interp(grid, c[xkey], c[ykey], left=np.nan, right=np.nan) for c in curves])
+    return grid, np.nanmean(ys, 0), np.nanstd(ys, 0)
+
+
+def wall_clock_curves(summaries: list[dict]) -> dict:
+    """Fig. 1's data: {(cell, method, card): (minutes, seed mean, seed std, seeds)} of the
+    training-episode return against the run's wall-clock time (compile included)."""
+    out = {}
+    for key in sorted({(s["cell"], s["method"], s.get("card") or "?") for s in summaries}):
+        curves = [s["wall_curve"] for s in summaries if (s["cell"], s["method"], s.get("card") or "?") == key
+                  and s.get("wall_curve", {}).get("wall_s")]
+        if curves:
+            t, m, sd = _mean_band(curves, "wall_s", "train_return")
+            out[key] = (t / 60.0, m, sd, len(curves))
+    return out
+
+
+def posterior_curves(summaries: list[dict]) -> dict:
+    """Fig. 4's data: {(cell, method): (env steps, mean posterior loss, seeds)} for the methods
+    that log one (TRVAE, beta-VAE). A run logs the mean over its seeds, which every seed's summary
+    carries, so this is the mean over seeds."""
+    out = {}
+    for cell, method in sorted({(s["cell"], s["method"]) for s in summaries if s.get("posterior_curve")}):
+        curves = [s["posterior_curve"] for s in summaries
+                  if (s["cell"], s["method"]) == (cell, method) and s.get("posterior_curve")]
+        x, m, _ = _mean_band(curves, "env_steps", "posterior_loss")
+        out[(cell, method)] = (x, m, len(curves))
+    return out
+
+
+def beta2_points(summaries: list[dict]) -> dict:
+    """Fig. 17's data: {(cell, setting): [(beta2, mean, std, seeds), ...] sorted by beta2}, the final
+    training-episode return of TRVAE runs that differ from each other in ``repr.beta2`` alone (the
+    setting: the method name with beta2 at the paper's value); settings with fewer than two beta2
+    values are left out."""
+    groups = {}
+    for s in summaries:
+        if s["variant"] != "trvae":
+            continue
+        cfg = config_lib.from_dict(s["config"])
+        paper_beta2 = config_lib.make_config("paper", variant="trvae").repr.beta2
+        rest = method_name(config_lib.with_values(cfg, {"repr.beta2": paper_beta2}))  # the method but beta2
+        groups.setdefault((s["cell"], rest), {}).setdefault(float(cfg.repr.beta2), []).append(s["final_train_return"])
+    return {key: [(b, float(np.mean(v)), float(np.std(v)), len(v)) for b, v in sorted(by_beta.items())]
+            for key, by_beta in sorted(groups.items()) if len(by_beta) >= 2}
+
+
+def plot_extra(summaries: list[dict], out_dir: str) -> list[str]:
+    """Fig. 1-style return vs wall-clock, Fig. 4-style posterior loss and Fig. 17-style beta2
+    ablation, one PNG per cell each, where the summaries hold the data."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+
+    def save(fig, name):
+        fig.tight_layout()
+        path = os.path.join(out_dir, name)
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        paths.append(path)
+
+    wall = wall_clock_curves(summaries)
+    for cell in sorted({k[0] for k in wall}):
+        fig, ax = plt.subplots(figsize=(5.5, 3.6))
+        for (c, method, card), (t, m, sd, n) in wall.items():
+            if c == cell:
+                ax.plot(t, m, label=f"{method} ({n}, {card})")
+                ax.fill_between(t, m - sd, m + sd, alpha=0.2)
+        ax.set(title=f"{cell}: training-episode return vs wall-clock", xlabel="minutes (compile included)")
+        ax.legend(fontsize=6)
+        save(fig, f"results_{cell}_wall.png")
+    post = posterior_curves(summaries)
+    for cell in sorted({k[0] for k in post}):
+        fig, ax = plt.subplots(figsize=(5.5, 3.6))
+        for (c, method), (x, m, n) in post.items():
+            if c == cell:
+                ax.plot(x, m, label=f"{method} ({n} seeds)")
+        ax.set(title=f"{cell}: posterior loss (seed mean)", xlabel="env steps", yscale="log")
+        ax.legend(fontsize=6)
+        save(fig, f"results_{cell}_posterior.png")
+    ablation = beta2_points(summaries)
+    for cell in sorted({k[0] for k in ablation}):
+        fig, ax = plt.subplots(figsize=(5.5, 3.6))
+        for (c, setting), pts in ablation.items():
+            if c == cell:
+                b, m, sd, n = (np.array(v) for v in zip(*pts))
+                ax.errorbar(np.where(b > 0, b, np.nan), m, yerr=sd, marker="o", capsize=3,
+                            label=f"{setting} ({int(n.min())}-{int(n.max())} seeds)")
+        ax.set(title=f"{cell}: final training return vs beta2 (beta2 = 0 not shown)", xlabel="beta2", xscale="log")
+        ax.legend(fontsize=6)
+        save(fig, f"results_{cell}_beta2.png")
+    return paths
+
+
 BEGIN, END = "<!-- report:begin -->", "<!-- report:end -->"
 
 
@@ -255,7 +356,8 @@ def main(argv=None) -> int:
                                                 "same cell, method and seed)")
     ap.add_argument("--results", default="docs/results", help="folder of the per-seed summaries")
     ap.add_argument("--out", default="docs/results.md", help="markdown file whose report block is rewritten")
-    ap.add_argument("--figures", default=None, help="also write one PNG per cell into this folder")
+    ap.add_argument("--figures", default=None, help="also write the figures (per cell: returns, wall-clock, "
+                                                    "posterior loss, beta2) into this folder")
     args = ap.parse_args(argv)
     for d in args.run_dirs:
         for p in write_summaries(summarize_run(d), args.results):
@@ -277,7 +379,7 @@ def main(argv=None) -> int:
     print(f"wrote the table of {len(summaries)} seed summaries into {args.out}")
     if args.figures:
         os.makedirs(args.figures, exist_ok=True)
-        for p in plot_cells(summaries, args.figures):
+        for p in plot_cells(summaries, args.figures) + plot_extra(summaries, args.figures):
             print(f"wrote {p}")
     return 0
 
