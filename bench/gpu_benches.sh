@@ -18,7 +18,7 @@ run() {  # run SECONDS CMD...: CMD under a timeout of at most SECONDS, none if n
   timeout "$((want < left ? want : left))" "$@" 2>&1 | grep -v warp
 }
 for o in while fixed; do
-  run 80 python3 bench/rollout_latency.py --envs 20 --agents 4 --what physics-lm,env,rollout --env-options solver_loop=$o
+  run 80 python3 bench/rollout_latency.py --envs 20 --agents 4 --what physics,physics-lm,env,rollout --env-options solver_loop=$o
 done
 # the same with XLA's loops in CUDA graphs (on-device loop predicates: conditional graph nodes)
 for o in while fixed; do

@@ -307,34 +307,42 @@ def test_block_contact_solve_matches_mjx_forward():
     assert active > 0  # contacts were being solved
 
 
-def test_fixed_newton_loop_gives_the_while_loops_iterates_with_no_unbounded_loop():
-    """solver_loop='fixed' runs the block solve's Newton loop as a scan that masks converged envs:
-    a batch of crashing drones among resting landmarks steps bit for bit as with MJX's
-    while_loop, and the compiled batch step holds no loop without a known trip count (the
-    while_loop's predicate is what a GPU reads back to the host each iteration)."""
+@pytest.mark.parametrize("landmarks", [True, False])
+def test_fixed_newton_loop_gives_the_while_loops_iterates_with_no_unbounded_loop(landmarks):
+    """solver_loop='fixed' runs the block solve's Newton loop as a scan that masks converged envs.
+    With the landmarks, a batch of crashing drones steps bit for bit as with MJX's while_loop;
+    drones alone (which 'while' leaves to mjx.forward) take the block path and agree to float32
+    rounding as they land and rest. Either way the compiled batch step then holds no loop without a
+    known trip count (the while_loop's predicate is what a GPU reads back to the host)."""
     import re
 
     out, loops = {}, {}
     for loop in ("while", "fixed"):
-        env = envs.make("flock", 4, "RPM", obs="kin", landmarks=True, solver_loop=loop)
+        env = envs.make("flock", 4, "RPM", obs="kin", landmarks=landmarks, solver_loop=loop)
         s = jax.vmap(env.reset)(jax.random.split(KEY, 4))
-        act = jax.random.uniform(jax.random.PRNGKey(3), (40, 4, 4, 4), minval=-1.0, maxval=1.0)
+        if landmarks:  # random motor commands: crashes
+            act = jax.random.uniform(jax.random.PRNGKey(3), (40, 4, 4, 4), minval=-1.0, maxval=1.0)
+        else:  # motors off: the drones fall and land (a crash would amplify the rounding)
+            act = -jnp.ones((48, 4, 4, 4))
 
         def body(s, a, env=env):
             s = env.step_batch(s, a)
-            return s, (s.drones.pos, s.data.qpos, s.contact)
+            return s, (s.drones.pos, s.contact)
 
         run = jax.jit(lambda s, a, body=body: jax.lax.scan(body, s, a)[1])
         out[loop] = [np.asarray(x) for x in run(s, act)]
         hlo = jax.jit(env.step_batch).lower(s, act[0]).compile().as_text()
         whiles = [ln for ln in hlo.splitlines() if re.search(r"= .*? while\(", ln)]
         loops[loop] = sum("known_trip_count" not in ln for ln in whiles)
-    assert out["while"][2].any()  # drones touched the ground
-    for a, b in zip(out["while"], out["fixed"]):
-        np.testing.assert_array_equal(a, b)
+    assert out["while"][1].mean() > 0.05  # drones were on the ground in a good share of the steps
+    np.testing.assert_array_equal(out["fixed"][1], out["while"][1])
+    if landmarks:
+        np.testing.assert_array_equal(out["fixed"][0], out["while"][0])
+    else:
+        np.testing.assert_allclose(out["fixed"][0], out["while"][0], atol=1e-6)
     assert loops == {"while": 1, "fixed": 0}
-    with pytest.raises(ValueError, match="solver_loop='fixed'.*landmarks"):
-        envs.make("flock", 4, "RPM", obs="kin", solver_loop="fixed")
+    with pytest.raises(ValueError, match="solver_loop='fixed'.*contact_solve='blocks'"):
+        envs.make("flock", 4, "RPM", obs="kin", solver_loop="fixed", contact_solve="mjx")
 
 
 def _touching_states(env, num_envs=8):

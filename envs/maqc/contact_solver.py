@@ -64,16 +64,18 @@ class BlockPlan:
             raise ValueError(f"newton_loop={self.newton_loop!r} is not valid; allowed values: {NEWTON_LOOPS}")
 
 
-def plan_for(mj_model: mujoco.MjModel, hub_bodies: int) -> BlockPlan | None:
+def plan_for(mj_model: mujoco.MjModel, hub_bodies: int, allow_no_leaves: bool = False) -> BlockPlan | None:
     """The block layout of ``mj_model``: bodies 1..hub_bodies are the hub, later bodies leaves.
 
     None unless every body is a free joint on the world (so M is block diagonal), the solver is
     Newton with pyramidal cones, and no candidate contact pair joins two leaf bodies. The plan
-    also lists the contacts' bodies where ``contact_constraint`` can build the rows.
+    also lists the contacts' bodies where ``contact_constraint`` can build the rows. A scene of
+    the hub alone gets no plan (``mjx.forward`` runs) unless ``allow_no_leaves``: then the Hessian
+    is the hub's dense one, as MJX's, and the rest of the block path applies.
     """
     m = mj_model
     nb = m.nbody - 1
-    if nb <= hub_bodies or m.opt.solver != mujoco.mjtSolver.mjSOL_NEWTON:
+    if nb < hub_bodies or (nb == hub_bodies and not allow_no_leaves) or m.opt.solver != mujoco.mjtSolver.mjSOL_NEWTON:
         return None
     if m.opt.cone != mujoco.mjtCone.mjCONE_PYRAMIDAL or m.nsensor or m.neq or m.ntendon:
         return None
@@ -197,6 +199,11 @@ def hessian_solve(mass: jax.Array, jac: jax.Array, weight: jax.Array, rhs: jax.A
     """
     h, n_leaf = plan.hub, plan.num_leaves
     hess = mass + (jac.T * weight) @ jac
+    if n_leaf == 0:  # the hub alone
+        hess = _sym(hess)
+        if plan.hub_solve == "blocked":
+            return _blocked_cholesky_solve(hess, rhs)
+        return cho_solve(cho_factor(hess, lower=True), rhs)
     h_hub, h_leaf, h_cross = _gather_blocks(_sym(hess), plan)
     g_leaf = rhs[h:].reshape(n_leaf, 6)
     # Leaf solves: H_ll^-1 [H_lh | g_l], one multi-right-hand-side solve per leaf.

@@ -69,12 +69,7 @@ class MAQCEnv:
             # device in a multi-process run (trvae_jax/parallel.py).
             self.mjx_model = mjx.put_model(self.mj_model, device=jax.local_devices()[0], impl="jax")
             self._geom_drone = jnp.asarray(self.scene_info.geom_drone)
-            if cfg.contact_solve == "blocks":
-                self.block_plan = contact_solver.plan_for(self.mj_model, self.num_agents)
-                if self.block_plan is not None:
-                    self.block_plan = dataclasses.replace(self.block_plan, newton_loop=cfg.solver_loop)
-                elif cfg.solver_loop != "while":
-                    raise ValueError(f"solver_loop={cfg.solver_loop!r}: this scene does not fit the block solve")
+            self.block_plan = self._plan(self.mj_model)
         self._sleep = None  # the drones-only scene of sleeping landmarks (sleep.py)
         if cfg.sleeping_landmarks:
             mj_small, info_small = scene.build_model(
@@ -83,12 +78,25 @@ class MAQCEnv:
             small = mjx.put_model(mj_small, device=jax.local_devices()[0], impl="jax")
             self._sleep = _DronesOnly(
                 model=small, data=mjx.make_data(small, device=jax.local_devices()[0], impl="jax"),
-                plan=contact_solver.plan_for(mj_small, self.num_agents) if cfg.contact_solve == "blocks" else None,
+                plan=self._plan(mj_small),
                 geom_drone=jnp.asarray(info_small.geom_drone))
         self._init_pos = drone.init_positions(self.num_agents)
         self.vision = cfg.obs == "rgbd"
         self.camera_cfg = camera.CameraConfig(shadows=cfg.shadows)
         self._frame_cache: dict[str, np.ndarray] = {}
+
+    def _plan(self, mj_model):
+        """The block solve's plan for ``mj_model`` (None: ``mjx.forward``), with the Newton loop of
+        ``solver_loop``. A fixed-length loop needs the block path, so with ``solver_loop='fixed'``
+        a scene of drones alone gets a plan too (its Hessian is the drones' dense one)."""
+        cfg = self.cfg
+        if cfg.contact_solve != "blocks":
+            return None
+        fixed = cfg.solver_loop == "fixed"
+        plan = contact_solver.plan_for(mj_model, self.num_agents, allow_no_leaves=fixed)
+        if plan is None and fixed:
+            raise ValueError("solver_loop='fixed' needs the block contact solve, which this scene does not fit")
+        return None if plan is None else dataclasses.replace(plan, newton_loop=cfg.solver_loop)
 
     @property
     def num_landmarks(self) -> int:

@@ -72,8 +72,9 @@ class EnvOptions:
     """The block solve's Newton loop: 'while' (MJX's: it stops once every env of the batch has
     converged, which on a GPU reads the loop's predicate back to the host after every iteration)
     or 'fixed' (always ``solver_iterations`` iterations, each env keeping its values once
-    converged: the same iterates, with no device-to-host read in the step). Needs the block
-    solve: landmarks loaded and ``contact_solve='blocks'``."""
+    converged: the same iterates, with no device-to-host read in the step). Needs
+    ``contact_solve='blocks'``; a scene of drones alone, which 'while' leaves to ``mjx.forward``,
+    then takes the block path too (the same solution up to float32 rounding)."""
     sleeping_landmarks: bool = False
     """Speed option (the original never lets a landmark sleep): landmarks at rest with no drone
     near leave the solve, frozen, and the drones step with the drones-only model until a drone
@@ -129,13 +130,9 @@ def validate(cfg: MAQCConfig) -> None:
     _check_choice("jacobian", cfg.jacobian, ("auto", "sparse", "dense"))
     _check_choice("contact_solve", cfg.contact_solve, CONTACT_SOLVES)
     _check_choice("solver_loop", cfg.solver_loop, SOLVER_LOOPS)
-    if cfg.solver_loop == "fixed":
-        has_landmarks = cfg.landmarks if cfg.landmarks is not None else cfg.obs != "kin"
-        if not has_landmarks or cfg.backend != "mjx" or cfg.contact_solve != "blocks" or cfg.sleeping_landmarks:
-            raise ValueError("solver_loop='fixed' runs in the block contact solve: it needs landmarks loaded "
-                             "(obs='rgbd' or landmarks=True), backend='mjx' and contact_solve='blocks', and "
-                             "no sleeping_landmarks: without landmarks (and in the sleeping envs' drones-only "
-                             "scene) MJX's own solve runs, with its while_loop")
+    if cfg.solver_loop == "fixed" and (cfg.backend != "mjx" or cfg.contact_solve != "blocks"):
+        raise ValueError("solver_loop='fixed' is a loop of the block contact solve: it needs backend='mjx' and "
+                         f"contact_solve='blocks' (got backend={cfg.backend!r}, contact_solve={cfg.contact_solve!r})")
     if cfg.backend == "jax_contacts" and cfg.drone_collision == "cylinder":
         raise ValueError("backend='jax_contacts' collides drones as spheres or not at all: drone_collision "
                          "'sphere' or 'none' (the cylinder-cylinder pair needs MJX: backend='mjx')")
