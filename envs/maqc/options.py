@@ -8,13 +8,13 @@ import dataclasses
 import numpy as np
 
 from envs.maqc import control, tasks
+from envs.maqc.contact_solver import NEWTON_LOOPS
 
 PHYSICS_MODES = ("PYB", "DYN", "PYB_GND_DRAG_DW")
 DRONE_COLLISIONS = ("sphere", "cylinder", "none")
 BACKENDS = ("mjx", "jax", "jax_contacts")
 OBS_TYPES = ("rgbd", "kin")
 CONTACT_SOLVES = ("mjx", "blocks")
-SOLVER_LOOPS = ("while", "fixed")  # contact_solver.NEWTON_LOOPS
 DEPTH_MODES = ("code", "metric")
 NOISE_MODES = ("none", "shared", "agent")
 
@@ -129,7 +129,7 @@ def validate(cfg: MAQCConfig) -> None:
     _check_choice("reward_form", cfg.reward_form, tasks.REWARD_FORMS)
     _check_choice("jacobian", cfg.jacobian, ("auto", "sparse", "dense"))
     _check_choice("contact_solve", cfg.contact_solve, CONTACT_SOLVES)
-    _check_choice("solver_loop", cfg.solver_loop, SOLVER_LOOPS)
+    _check_choice("solver_loop", cfg.solver_loop, NEWTON_LOOPS)
     if cfg.solver_loop == "fixed" and (cfg.backend != "mjx" or cfg.contact_solve != "blocks"):
         raise ValueError("solver_loop='fixed' is a loop of the block contact solve: it needs backend='mjx' and "
                          f"contact_solve='blocks' (got backend={cfg.backend!r}, contact_solve={cfg.contact_solve!r})")
