@@ -212,6 +212,14 @@ def render_table1(summaries: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _mean_band(curves: list[dict], xkey: str, ykey: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Seed mean and std of curves on the union of their x values (each interpolated, NaN outside
+    its own range)."""
+    grid = np.array(sorted({x for c in curves for x in c[xkey]}), float)
+    ys = np.array([np.interp(grid, c[xkey], c[ykey], left=np.nan, right=np.nan) for c in curves])
+    return grid, np.nanmean(ys, 0), np.nanstd(ys, 0)
+
+
 def plot_cells(summaries: list[dict], out_dir: str) -> list[str]:
     """Fig. 5-style return vs env steps per cell (seed mean, band = std), one PNG per cell."""
     import matplotlib
@@ -229,9 +237,7 @@ def plot_cells(summaries: list[dict], out_dir: str) -> list[str]:
                 curves = [s[key] for s in ss if s.get(key)]
                 if not curves:
                     continue
-                grid = np.array(sorted({x for c in curves for x in c["env_steps"]}))
-                ys = np.array([np.interp(grid, c["env_steps"], c[ykey], left=np.nan, right=np.nan) for c in curves])
-                m, sd = np.nanmean(ys, 0), np.nanstd(ys, 0)
+                grid, m, sd = _mean_band(curves, "env_steps", ykey)
                 ax.plot(grid, m, label=f"{method} ({len(curves)})")
                 ax.fill_between(grid, m - sd, m + sd, alpha=0.2)
         for ax, title in zip(axes, ("training-episode return", "deterministic eval return")):
@@ -244,14 +250,6 @@ def plot_cells(summaries: list[dict], out_dir: str) -> list[str]:
         plt.close(fig)
         paths.append(path)
     return paths
-
-
-def _mean_band(curves: list[dict], xkey: str, ykey: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Seed mean and std of curves on the union of their x values (each interpolated, NaN outside
-    its own range)."""
-    grid = np.array(sorted({x for c in curves for x in c[xkey]}), float)
-    ys = np.array([np.interp(grid, c[xkey], c[ykey], left=np.nan, right=np.nan) for c in curves])
-    return grid, np.nanmean(ys, 0), np.nanstd(ys, 0)
 
 
 def wall_clock_curves(summaries: list[dict]) -> dict:
