@@ -2,8 +2,9 @@
 # Short GPU measurements in one device call (or after a long run, in what is left of the call):
 #   bash bench/gpu_benches.sh [DEADLINE_S]
 # in this order: the block solve's Newton loop at the paper preset's E = 20 (MJX's while_loop
-# against a fixed count; then both with XLA's while loops in CUDA graphs), the learner's bf16 A/B and its seed-batching, the two baselines'
-# end-to-end throughput, and the physics of backend="jax_contacts" against MJX's.
+# against a fixed count; then both with XLA's while loops in CUDA graphs), the learner's bf16 A/B
+# and its seed-batching, the two baselines' end-to-end throughput, and the physics of
+# backend="jax_contacts" against MJX's.
 # Each bench has its own timeout, cut to what is left before DEADLINE_S (seconds of this script,
 # default 580), so that one that hangs cannot eat the call and the last ones are skipped cleanly.
 set -u
