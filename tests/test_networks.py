@@ -58,6 +58,29 @@ def test_log_sigma_squash_bounds_and_init():
     np.testing.assert_allclose(enc.apply(params, img)[0], enc.apply(params, img.astype(jnp.float32) / 255.0)[0], atol=1e-5)
 
 
+@pytest.mark.parametrize("kind, std0", [("sigmoid", 0.1), ("sigmoid", 0.45), ("exp", 0.1), ("exp", 2.0)])
+def test_gaussian_std_starts_at_the_asked_std(kind, std0):
+    p = nets.GaussianStd(3, kind, std0).init(KEY)
+    rho = np.asarray(p["params"]["rho"], np.float64)
+    # the parameterisations' closed forms, evaluated on the stored rho
+    std = 0.5 / (1 + np.exp(-rho)) if kind == "sigmoid" else np.exp(rho)
+    np.testing.assert_allclose(std, std0, rtol=1e-6)
+    # 0 keeps the defaults: rho0 = 1 (std 0.366) and rho0 = 0 (std 1)
+    np.testing.assert_array_equal(nets.GaussianStd(3, kind).init(KEY)["params"]["rho"], 1.0 if kind == "sigmoid" else 0.0)
+
+
+def test_action_std_init_reaches_every_variants_policy():
+    from trvae_jax import config, variants
+
+    for name in ("truestate", "pixels", "trvae", "mat"):
+        cfg = config.make_config("cpu-smoke", variant=name, ppo={"action_std_init": 0.2})
+        params = variants.get(name).make(cfg, 3).init(KEY, 2)
+        rhos = [np.asarray(v) for k, v in jax.tree_util.tree_leaves_with_path(params)
+                if "std" in jax.tree_util.keystr(k) and "rho" in jax.tree_util.keystr(k)]
+        assert len(rhos) == 1, name
+        np.testing.assert_allclose(0.5 / (1 + np.exp(-rhos[0].astype(np.float64))), 0.2, rtol=1e-6, err_msg=name)
+
+
 def test_actor_critic_heads():
     actor = nets.Actor(action_dim=3)
     p = actor.init(KEY, jnp.zeros((5, 64)))

@@ -52,6 +52,9 @@ class PPOConfig:
     adam_eps: float = 1e-6
     actor_lr: float = 5e-4
     critic_lr: float = 5e-3
+    action_std_init: float = 0.0
+    """Initial std of the Gaussian policy, in (0, 0.5) (std = 0.5 sigmoid(rho)); 0 keeps the paper
+    preset's rho0 = 1 (std0 = 0.3655, MA2CL's drone config). An exploration ablation, not a preset."""
 
     @property
     def batch_pairs(self) -> int:
@@ -427,6 +430,10 @@ def validate(cfg: TrainConfig) -> None:
         _in_range(f"ppo.{name}", getattr(cfg.ppo, name), 0.0, math.inf, low_open=True)
     for name in ("ent_coef", "value_coef"):
         _in_range(f"ppo.{name}", getattr(cfg.ppo, name), 0.0, math.inf)
+    std0 = cfg.ppo.action_std_init
+    if not (isinstance(std0, (int, float)) and not isinstance(std0, bool) and 0 <= std0 < 0.5):
+        raise ConfigError(f"ppo.action_std_init must be 0 (the preset's start) or an initial std in (0, 0.5) "
+                          f"(the std is 0.5 sigmoid(rho)), got {std0!r}")
     for name in ("encoder_lr", "decoder_lr"):
         _in_range(f"repr.{name}", getattr(cfg.repr, name), 0.0, math.inf, low_open=True)
     for name in ("beta1", "beta2", "ae_lambda", "decoder_weight_decay"):

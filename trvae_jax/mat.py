@@ -99,6 +99,8 @@ class MAT(nn.Module):
     heads: int = 1
     dtype: Any = None
     """Compute dtype of the image CNN (``TrainConfig.compute_dtype``)."""
+    std0: float = 0.0
+    """Initial action std (``networks.GaussianStd``); 0 = its default."""
 
     def setup(self):
         self.cnn = networks.NatureEncoder(head="pixel", dtype=self.dtype)
@@ -108,7 +110,7 @@ class MAT(nn.Module):
         self.action_ln = nn.LayerNorm(epsilon=1e-5)
         self.value_head = _ValueHead()
         self.mean_head = _MeanHead(self.action_dim)
-        self.std = networks.GaussianStd(self.action_dim, "sigmoid")
+        self.std = networks.GaussianStd(self.action_dim, "sigmoid", self.std0)
 
     def encode(self, pixels: Array) -> tuple[Array, Array]:
         """pixels [B, N, H, W, C] -> (rep [B, N, embed], value [B, N])."""
@@ -154,7 +156,7 @@ def make(cfg: TrainConfig, action_dim: int):
     from trvae_jax.model import C, H, Model, W
 
     pc = cfg.ppo
-    net = MAT(action_dim, dtype=cfg.compute_dtype)
+    net = MAT(action_dim, dtype=cfg.compute_dtype, std0=pc.action_std_init)
     n_agents = cfg.agents
 
     def init(key, num_agents=n_agents):

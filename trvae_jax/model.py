@@ -118,7 +118,7 @@ def ppo_model(cfg: TrainConfig, *, init, policy, critic, features, groups, expor
 
 @register("truestate", observation="kin", doc="MAPPO on the KIN state (spec §3.7)")
 def make_truestate(cfg: TrainConfig, action_dim: int) -> Model:
-    actor, critic_net = networks.Actor(action_dim), networks.Critic()
+    actor, critic_net = networks.Actor(action_dim, std0=cfg.ppo.action_std_init), networks.Critic()
 
     def init(key, num_agents=cfg.agents):
         ka, kc = jax.random.split(key)
@@ -143,7 +143,8 @@ def make_truestate(cfg: TrainConfig, action_dim: int) -> Model:
 @register("pixels", observation="rgbd", doc="pixel MAPPO: actor CNN on its own frame, critic CNN on all (spec §3.6)")
 def make_pixels(cfg: TrainConfig, action_dim: int) -> Model:
     dt = cfg.compute_dtype
-    actor, critic_net = networks.PixelActor(action_dim, dtype=dt), networks.PixelCritic(dtype=dt)
+    actor = networks.PixelActor(action_dim, dtype=dt, std0=cfg.ppo.action_std_init)
+    critic_net = networks.PixelCritic(dtype=dt)
 
     def init(key, num_agents=cfg.agents):
         ka, kc = jax.random.split(key)
@@ -189,7 +190,7 @@ def make_latent(cfg: TrainConfig, action_dim: int, *, head: str, trust_region: b
     rc, pc = cfg.repr, cfg.ppo
     encoder = networks.NatureEncoder(head, rc.latent_dim, rc.log_sigma_min, rc.log_sigma_max, dtype=cfg.compute_dtype)
     decoder = networks.NatureDecoder(dtype=cfg.compute_dtype)
-    actor, critic_net = networks.Actor(action_dim), networks.Critic()
+    actor, critic_net = networks.Actor(action_dim, std0=cfg.ppo.action_std_init), networks.Critic()
     d = rc.latent_dim
 
     def init(key, num_agents=cfg.agents):

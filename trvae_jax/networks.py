@@ -15,6 +15,7 @@ features after their LayerNorm) is float32, so the losses are computed in float3
 
 from __future__ import annotations
 
+import math
 from typing import Any, Callable, Literal
 
 import flax.linen as nn
@@ -175,14 +176,22 @@ class MLPBase(nn.Module):
 
 
 class GaussianStd(nn.Module):
-    """State-independent std: 0.5 sigmoid(rho), rho0 = 1 (MA2CL), or exp(rho), rho0 = 0."""
+    """State-independent std: 0.5 sigmoid(rho), rho0 = 1 (MA2CL), or exp(rho), rho0 = 0.
+
+    ``std0`` > 0 starts the std there instead (rho0 = logit(2 std0) or log std0): the exploration
+    noise ablation of ``ppo.action_std_init``; 0 keeps the parameterisation's own start.
+    """
 
     action_dim: int
     kind: Literal["sigmoid", "exp"] = "sigmoid"
+    std0: float = 0.0
 
     @nn.compact
     def __call__(self) -> Array:
-        init = 1.0 if self.kind == "sigmoid" else 0.0
+        if self.std0 > 0:
+            init = math.log(2 * self.std0 / (1 - 2 * self.std0)) if self.kind == "sigmoid" else math.log(self.std0)
+        else:
+            init = 1.0 if self.kind == "sigmoid" else 0.0
         rho = self.param("rho", nn.initializers.constant(init), (self.action_dim,))
         return 0.5 * jax.nn.sigmoid(rho) if self.kind == "sigmoid" else jnp.exp(rho)
 
@@ -192,11 +201,13 @@ class Actor(nn.Module):
 
     action_dim: int
     std_param: Literal["sigmoid", "exp"] = "sigmoid"
+    std0: float = 0.0
+    """Initial std (``GaussianStd``); 0 = the parameterisation's default."""
 
     @nn.compact
     def __call__(self, x: Array) -> tuple[Array, Array]:
         mean = _dense(self.action_dim, 0.01, name="mean")(MLPBase(name="base")(x))
-        return mean, GaussianStd(self.action_dim, self.std_param, name="std")()
+        return mean, GaussianStd(self.action_dim, self.std_param, self.std0, name="std")()
 
 
 class Critic(nn.Module):
@@ -213,11 +224,14 @@ class PixelActor(nn.Module):
     action_dim: int
     std_param: Literal["sigmoid", "exp"] = "sigmoid"
     dtype: Any = None
+    std0: float = 0.0
+    """Initial std (``GaussianStd``); 0 = the parameterisation's default."""
 
     @nn.compact
     def __call__(self, obs: Array) -> tuple[Array, Array]:
         h = NatureEncoder(head="pixel", dtype=self.dtype, name="encoder")(obs)
-        return _dense(self.action_dim, 0.01, name="mean")(h), GaussianStd(self.action_dim, self.std_param, name="std")()
+        mean = _dense(self.action_dim, 0.01, name="mean")(h)
+        return mean, GaussianStd(self.action_dim, self.std_param, self.std0, name="std")()
 
 
 class PixelCritic(nn.Module):
