@@ -376,11 +376,11 @@ def _positive_int(name: str, value) -> None:
         raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
 
 
-def _in_range(name: str, value, low: float, high: float, low_open: bool = False) -> None:
+def _in_range(name: str, value, low: float, high: float, low_open: bool = False, high_open: bool = False) -> None:
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    ok = ok and (value > low if low_open else value >= low) and value <= high
+    ok = ok and (value > low if low_open else value >= low) and (value < high if high_open else value <= high)
     if not ok:
-        span = f"{'(' if low_open else '['}{low:g}, {high:g}]"
+        span = f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
         raise ConfigError(f"{name} must be a finite number in {span}, got {value!r}")
 
 
@@ -430,10 +430,8 @@ def validate(cfg: TrainConfig) -> None:
         _in_range(f"ppo.{name}", getattr(cfg.ppo, name), 0.0, math.inf, low_open=True)
     for name in ("ent_coef", "value_coef"):
         _in_range(f"ppo.{name}", getattr(cfg.ppo, name), 0.0, math.inf)
-    std0 = cfg.ppo.action_std_init
-    if not (isinstance(std0, (int, float)) and not isinstance(std0, bool) and 0 <= std0 < 0.5):
-        raise ConfigError(f"ppo.action_std_init must be 0 (the preset's start) or an initial std in (0, 0.5) "
-                          f"(the std is 0.5 sigmoid(rho)), got {std0!r}")
+    _in_range("ppo.action_std_init (0 = the preset's start, else the initial std; std = 0.5 sigmoid(rho))",
+              cfg.ppo.action_std_init, 0.0, 0.5, high_open=True)
     for name in ("encoder_lr", "decoder_lr"):
         _in_range(f"repr.{name}", getattr(cfg.repr, name), 0.0, math.inf, low_open=True)
     for name in ("beta1", "beta2", "ae_lambda", "decoder_weight_decay"):
