@@ -138,8 +138,13 @@ def load_summaries(root: str) -> list[dict]:
     return [json.load(open(p)) for p in sorted(glob.glob(os.path.join(root, "*", "*.json")))]
 
 
+def _finite(values) -> list[float]:
+    """The values that are numbers (a summary holds None or NaN where a run logged no finite return)."""
+    return [float(v) for v in values if v is not None and math.isfinite(v)]
+
+
 def _ms(x: list[float]) -> str:
-    x = np.asarray([v for v in x if v is not None and math.isfinite(v)], float)
+    x = np.asarray(_finite(x), float)
     if not len(x):
         return "n/a"
     return f"{x.mean():.2f} ± {x.std():.2f}" if len(x) > 1 else f"{x[0]:.2f}"
@@ -162,7 +167,7 @@ def render(summaries: list[dict]) -> str:
         if paper and paper[1]:
             parts = []
             for name, vals in (("train", tr), ("eval", ev)):
-                vals = [v for v in vals if math.isfinite(v)]
+                vals = _finite(vals)
                 if vals:
                     parts.append(f"{(np.mean(vals) - paper[0]) / paper[1]:+.1f} {name}")
             dist = ", ".join(parts) or "n/a"
@@ -183,7 +188,7 @@ FRESH = "env.reset_controller=True"  # fresh PID controllers: the setting that r
 
 
 def _entry(ss: list[dict]) -> str:
-    tr = [s["final_train_return"] for s in ss if s["final_train_return"] is not None and math.isfinite(s["final_train_return"])]
+    tr = _finite(s["final_train_return"] for s in ss)
     if not tr:
         return "n/a"
     txt = f"{np.mean(tr):.1f} ± {np.std(tr):.1f}" if len(tr) > 1 else f"{tr[0]:.1f}"
@@ -309,10 +314,11 @@ def scaling_points(summaries: list[dict]) -> dict:
             continue
         rows = []
         for n, ss in sorted(by_n.items()):
-            finite = lambda key: [v for v in (s[key] for s in ss) if v is not None and math.isfinite(v)]  # noqa: E731
-            tr, ev = finite("final_train_return"), finite("final_eval_return")
-            ms = lambda x: (float(np.mean(x)), float(np.std(x))) if x else (float("nan"), float("nan"))  # noqa: E731
-            rows.append((n, *ms(tr), *ms(ev), len(ss)))
+            stats = []
+            for field in ("final_train_return", "final_eval_return"):
+                x = _finite(s[field] for s in ss)
+                stats += [float(np.mean(x)), float(np.std(x))] if x else [float("nan"), float("nan")]
+            rows.append((n, *stats, len(ss)))
         out[key] = rows
     return out
 
