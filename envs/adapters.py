@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from envs.maqc import tasks
 
 
 def _import(name: str):
@@ -42,10 +43,13 @@ def _spaces(env):
             obs = gym.spaces.Box(0.0, np.inf, (n, 48, 64, 4), np.float32)
         else:
             obs = gym.spaces.Box(0, 255, (n, 48, 64, 4), np.uint8)
-    else:  # KIN (spec §7.2): z in [0, 1], everything else in [-1, 1]
-        low = np.full((n, 12), -1.0, np.float32)
+    else:  # KIN (spec §7.2): z in [0, 1], everything else in [-1, 1]; 'full' adds unbounded motor speeds
+        d = tasks.state_dim(env.cfg.state_obs)
+        low, high = np.full((n, d), -1.0, np.float32), np.ones((n, d), np.float32)
         low[:, 2] = 0.0
-        obs = gym.spaces.Box(low, np.ones((n, 12), np.float32), dtype=np.float32)
+        if env.cfg.state_obs == "full":
+            low[:, 16:], high[:, 16:] = -np.inf, np.inf  # the env clips no RPM action
+        obs = gym.spaces.Box(low, high, dtype=np.float32)
     act = gym.spaces.Box(-1.0, 1.0, (n, k), np.float32)
     return obs, act
 
@@ -211,7 +215,7 @@ def _make_brax_class():
 
         @property
         def observation_size(self) -> int:
-            return self.env.num_agents * 12
+            return self.env.num_agents * tasks.state_dim(self.env.cfg.state_obs)
 
         @property
         def action_size(self) -> int:

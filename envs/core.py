@@ -25,7 +25,7 @@ class Box:
 class Observation:
     """What the agents and the critic see. Leaves are [A, ...]."""
 
-    state: Array  # f32[A, 12] KIN vector of each drone
+    state: Array  # f32[A, S] state vector of each drone (S = 12 for KIN, 20 for env.state_obs='full')
     global_state: Array  # f32[A, G] critic input, the same row for every agent
     pixels: Array | None = None  # u8[A, 48, 64, 4] camera frames (vision observations)
 

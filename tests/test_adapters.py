@@ -9,14 +9,16 @@ pettingzoo = pytest.importorskip("pettingzoo")
 from envs import adapters  # noqa: E402
 
 
-def test_gymnasium_env_checker_kin():
+@pytest.mark.parametrize("state_obs, dim", [("kin", 12), ("full", 20)])
+def test_gymnasium_env_checker_state(state_obs, dim):
     from gymnasium.utils.env_checker import check_env
 
-    env = adapters.GymnasiumEnv("flock", 2, "PID", obs="kin")
+    env = adapters.GymnasiumEnv("flock", 2, "PID", obs="kin", state_obs=state_obs)
     check_env(env, skip_render_check=True)
     obs, _ = env.reset(seed=1)
     obs2, r, term, trunc, info = env.step(np.zeros((2, 3), np.float32))
-    assert obs.shape == (2, 12) and np.isfinite(r) and not term and not trunc
+    assert obs.shape == (2, dim) and np.isfinite(r) and not term and not trunc
+    assert env.observation_space.contains(obs2)
 
 
 def test_gymnasium_env_checker_camera():

@@ -24,6 +24,7 @@ KEY = jax.random.PRNGKey(0)
         (dict(task="flock", physics="PYB_GND"), ["physics='PYB_GND'", "PYB_GND_DRAG_DW"]),
         (dict(task="flock", backend="warp"), ["backend='warp'", "mjx"]),
         (dict(task="flock", obs="rgb"), ["obs='rgb'", "kin"]),
+        (dict(task="flock", state_obs="kin20"), ["state_obs='kin20'", "full"]),
         (dict(task="flock", colour="red"), ["unknown option", "colour", "drone_collision"]),
     ],
 )
@@ -76,6 +77,32 @@ def test_jit_vmap_all_combinations(task, action, n):
     assert not np.asarray(nonfinite).any() and not np.asarray(done).any()
     # the team reward is given to every agent
     np.testing.assert_array_equal(np.asarray(rew).min(-1), np.asarray(rew).max(-1))
+
+
+def test_full_state_observation_is_the_papers_twenty_values():
+    """env.state_obs='full': after RPM steps its motor speeds are the RPM layer's closed form
+    hover (1 + 0.05 a), read as 0.05 a hover / (max - hover); the KIN quantities are the KIN
+    observation of the same flight; the quaternion is the state's (unit norm); the angular
+    velocity keeps the magnitude that KIN's unit vector drops."""
+    a = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (3, 4)), jnp.float32)
+    obs = {}
+    for kind in ("kin", "full"):
+        env = envs.make("flock", 3, "RPM", backend="jax", obs="kin", state_obs=kind)
+        s = env.reset(KEY)
+        for _ in range(3):
+            s = env.step(s, a)
+        obs[kind] = (np.asarray(s.obs.state), np.asarray(s.obs.global_state))
+    kin, (full, glob) = obs["kin"][0], obs["full"]
+    assert full.shape == (3, 20) and glob.shape == (3, 60)
+    np.testing.assert_array_equal(glob, np.broadcast_to(full.reshape(-1), (3, 60)))
+    np.testing.assert_allclose(full[:, [0, 1, 2, 7, 8, 9, 10, 11, 12]], kin[:, :9], atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(full[:, 3:7], axis=-1), 1.0, atol=1e-6)
+    np.testing.assert_allclose(full[:, 3:7], np.asarray(s.drones.quat), atol=1e-6)
+    omega = full[:, 13:16] * 2 * np.pi
+    np.testing.assert_allclose(omega, np.asarray(s.drones.ang_vel), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(omega / np.linalg.norm(omega, axis=-1, keepdims=True), kin[:, 9:12], atol=1e-5)
+    want = 0.05 * np.asarray(a) * DRONE.hover_rpm / (DRONE.max_rpm - DRONE.hover_rpm)
+    np.testing.assert_allclose(full[:, 16:20], want, atol=1e-5)
 
 
 def test_random_actions_hit_the_ground_and_rest_on_it():

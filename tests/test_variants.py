@@ -48,11 +48,24 @@ def test_a_registered_variant_trains_like_the_one_it_wraps():
 
 
 def test_the_networks_input_shapes_are_the_envs_observation():
-    """model.H, W, C and KIN_DIM (what the networks are built for) against the env's own spec."""
+    """model.H, W, C (what the image networks are built for) and KIN_DIM against the env's own spec."""
     import envs
-    from trvae_jax import model
+    from envs.maqc.tasks import KIN_DIM
 
     for obs, field in (("rgbd", "pixels"), ("kin", "state")):
         spec = envs.MAQCEnv(envs.MAQCConfig(num_agents=3, obs=obs)).observation_spec()
-        want = (model.H, model.W, model.C) if field == "pixels" else (model.KIN_DIM,)
+        want = (model.H, model.W, model.C) if field == "pixels" else (KIN_DIM,)
         assert getattr(spec, field).shape == (3, *want)
+
+
+@pytest.mark.parametrize("state_obs", ["kin", "full"])
+def test_truestate_nets_are_built_for_the_envs_state_vector(state_obs):
+    """The actor's and critic's input widths (their input LayerNorm) are the env's state and
+    global-state widths, for either ``env.state_obs``."""
+    import envs
+
+    cfg = config.make_config("paper", variant="truestate", agents=3, env={"state_obs": state_obs})
+    spec = envs.MAQCEnv(config.env_config(cfg)).observation_spec()
+    params = model.make_model(cfg, 3).init(jax.random.PRNGKey(0))
+    assert params["actor"]["params"]["base"]["feature_norm"]["scale"].shape == spec.state.shape[1:]
+    assert params["critic"]["params"]["base"]["feature_norm"]["scale"].shape == spec.global_state.shape[1:]

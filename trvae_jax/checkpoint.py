@@ -164,20 +164,21 @@ def restore(path: str, template, cfg: config_lib.TrainConfig):
 def export_policy(run_dir: str, params, cfg: config_lib.TrainConfig, action_dim: int) -> str:
     """Write policy/params.msgpack (encoder + actor of every seed) and policy/policy.json."""
     from envs.maqc.camera import IMAGE_SHAPE
-    from envs.maqc.tasks import KIN_DIM
+    from envs.maqc.tasks import state_dim
     from trvae_jax.model import export_params, make_model
 
     out = os.path.join(run_dir, "policy")
     os.makedirs(out, exist_ok=True)
     keep = export_params(jax.device_get(params), make_model(cfg, action_dim))
+    dim = state_dim(cfg.env.state_obs)
     with open(os.path.join(out, "params.msgpack"), "wb") as f:
         f.write(serialization.to_bytes(keep))
     contract = {
         "variant": cfg.variant, "task": cfg.task_name, "agents": cfg.agents, "action": cfg.action.upper(),
         "num_seeds": cfg.num_seeds, "action_dim": action_dim,
         "observation": ({"pixels": {"shape": [cfg.agents, *IMAGE_SHAPE], "dtype": "uint8"}} if cfg.pixels
-                        else {"state": {"shape": [cfg.agents, KIN_DIM], "dtype": "float32"},
-                              "global_state": {"shape": [cfg.agents, KIN_DIM * cfg.agents], "dtype": "float32"}}),
+                        else {"state": {"shape": [cfg.agents, dim], "dtype": "float32"},
+                              "global_state": {"shape": [cfg.agents, dim * cfg.agents], "dtype": "float32"}}),
         "action_space": {"shape": [cfg.agents, action_dim], "low": -1.0, "high": 1.0, "clipped": False},
         "config": config_lib.to_dict(cfg),
     }

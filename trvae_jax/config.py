@@ -349,9 +349,9 @@ def merge(base: dict, over: dict) -> dict:
 def rollout_bytes(cfg: TrainConfig) -> int:
     """Bytes of the uint8 image buffer of one iteration, all seeds (spec §4 layout)."""
     from envs.maqc.camera import IMAGE_SHAPE
-    from envs.maqc.tasks import KIN_DIM
+    from envs.maqc.tasks import state_dim
 
-    per_obs = math.prod(IMAGE_SHAPE) if cfg.pixels else 4 * KIN_DIM * (cfg.agents + 1)
+    per_obs = math.prod(IMAGE_SHAPE) if cfg.pixels else 4 * state_dim(cfg.env.state_obs) * (cfg.agents + 1)
     return (cfg.ppo.num_steps + 1) * cfg.ppo.num_envs * cfg.agents * per_obs * cfg.num_seeds
 
 
@@ -405,6 +405,9 @@ def validate(cfg: TrainConfig) -> None:
     if cfg.env.obs_noise == "none" and tuple(cfg.env.obs_noise_std) != EnvOptions.obs_noise_std:
         raise ConfigError(f"env.obs_noise_std={tuple(cfg.env.obs_noise_std)} is set but env.obs_noise is 'none': "
                           "choose env.obs_noise 'shared' or 'agent', or drop the sigmas")
+    if cfg.env.state_obs != EnvOptions.state_obs and cfg.pixels:
+        raise ConfigError(f"env.state_obs={cfg.env.state_obs!r} changes the state vector, which the image variant "
+                          f"{cfg.variant!r} does not see: use it with a state-based variant (truestate)")
     try:
         validate_env(env_config(cfg))
     except ValueError as e:

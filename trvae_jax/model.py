@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from envs.maqc.camera import IMAGE_SHAPE
-from envs.maqc.tasks import KIN_DIM
+from envs.maqc.tasks import state_dim
 from trvae_jax import distributions as dist
 from trvae_jax import losses, ma2cl, networks
 from trvae_jax.config import TrainConfig
@@ -98,7 +98,7 @@ def ppo_model(cfg: TrainConfig, *, init, policy, critic, features, groups, expor
     def loss(params, phi_old, batch, key):
         """Total minibatch loss L_pi + L_H + c_V L_V + L_repr (spec §7) and its metrics.
 
-        batch: ``pixels`` [M, N, H, W, C] (or ``state`` [M, N, KIN_DIM], ``global_state`` [M, N, G]),
+        batch: ``pixels`` [M, N, H, W, C] (or ``state`` [M, N, S], ``global_state`` [M, N, G]),
         ``action`` [M, N, A], ``log_prob`` [M, N], ``value`` [M] (rollout, normalised),
         ``target`` [M] (normalised return), ``advantage`` [M] (normalised).
         """
@@ -120,10 +120,12 @@ def ppo_model(cfg: TrainConfig, *, init, policy, critic, features, groups, expor
 def make_truestate(cfg: TrainConfig, action_dim: int) -> Model:
     actor, critic_net = networks.Actor(action_dim, std0=cfg.ppo.action_std_init), networks.Critic()
 
+    dim = state_dim(cfg.env.state_obs)
+
     def init(key, num_agents=cfg.agents):
         ka, kc = jax.random.split(key)
-        return {"actor": actor.init(ka, jnp.zeros((1, KIN_DIM))),
-                "critic": critic_net.init(kc, jnp.zeros((1, KIN_DIM * num_agents)))}
+        return {"actor": actor.init(ka, jnp.zeros((1, dim))),
+                "critic": critic_net.init(kc, jnp.zeros((1, dim * num_agents)))}
 
     def policy(params, obs, key, deterministic):
         return (*actor.apply(params["actor"], obs.state), None)

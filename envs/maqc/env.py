@@ -432,13 +432,17 @@ class MAQCEnv:
         return frames.rgba
 
     def _observe(self, drones, frame, key) -> Observation:
-        kin = tasks.kin_obs(self.cfg.task, drones.pos, drones.rpy, drones.vel, drones.ang_vel)
-        flat = kin.reshape(-1)
+        if self.cfg.state_obs == "full":
+            state = tasks.full_obs(self.cfg.task, drones.pos, drones.quat, drones.rpy, drones.vel, drones.ang_vel,
+                                   drones.last_rpm, self.c)
+        else:
+            state = tasks.kin_obs(self.cfg.task, drones.pos, drones.rpy, drones.vel, drones.ang_vel)
+        flat = state.reshape(-1)
         glob = jnp.broadcast_to(flat, (self.num_agents,) + flat.shape)
         pixels = None
         if self.vision:
             pixels = frame if self.cfg.obs_noise == "none" else self._noisy(frame, key)
-        return Observation(state=kin, global_state=glob, pixels=pixels)
+        return Observation(state=state, global_state=glob, pixels=pixels)
 
     def _noisy(self, frame: Array, key: Array) -> Array:
         """algorithm.md §13: Gaussian noise on the 0-255 scale, all 4 channels, rounded and clipped."""

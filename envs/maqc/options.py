@@ -52,6 +52,10 @@ class EnvOptions:
     """Load the four landmarks; default: only with image observations, as the original."""
     reset_controller: bool = False
     """Reset the PID controllers on every reset (the original never does)."""
+    state_obs: str = "kin"
+    """The state vector (``obs.state``, what the state-based variants see): 'kin' (MA2CL's 12-dim
+    KIN: angular velocity as a unit vector, no motor speeds) or 'full' (the paper's 20 values:
+    adds the quaternion, the angular velocity's magnitude and the motor speeds; ``tasks.full_obs``)."""
     reward_form: str = "code"
     """'code' (followers compare heights, the default) or 'paper' (eq. 9-12)."""
     jacobian: str = "auto"
@@ -126,6 +130,7 @@ def validate(cfg: MAQCConfig) -> None:
                 "the paper's values for 4 agents are (10, 5, 2, 5)"
             )
     _check_choice("drone_collision", cfg.drone_collision, DRONE_COLLISIONS)
+    _check_choice("state_obs", cfg.state_obs, tasks.STATE_OBS)
     _check_choice("reward_form", cfg.reward_form, tasks.REWARD_FORMS)
     _check_choice("jacobian", cfg.jacobian, ("auto", "sparse", "dense"))
     _check_choice("contact_solve", cfg.contact_solve, CONTACT_SOLVES)

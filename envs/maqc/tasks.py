@@ -1,10 +1,12 @@
-"""The two MAQC tasks: rewards, KIN observation, episode end (spec §3, §7.2, §8).
+"""The two MAQC tasks: rewards, state observations, episode end (spec §3, §7.2, §8).
 
 Rewards are per agent, computed from the positions after the env step; the MA2CL wrapper sums
 them and gives the sum to every agent (the team reward).
 """
 
 from __future__ import annotations
+
+import math
 
 import jax.numpy as jnp
 from jax import Array
@@ -41,6 +43,22 @@ def agent_rewards(task: str, pos: Array, reward_form: str = "code") -> Array:
 KIN_DIM = 12
 """Length of one drone's KIN observation (position, rpy, velocity, angular velocity)."""
 
+STATE_OBS = ("kin", "full")
+"""The state observation of the state-based variants: 'kin' (MA2CL's 12-dim KIN vector, spec
+§7.2, what the fixtures record) or 'full' (the paper's 20 values, ``full_obs``)."""
+
+FULL_DIM = 20
+"""Length of one drone's 'full' observation (position, quaternion, rpy, velocity, angular
+velocity, motor speeds: gym-pybullet-drones' state vector)."""
+
+MAX_ANG_VEL = 2 * math.pi
+"""rad/s: the 'full' observation's angular velocity is clip(omega, +-MAX_ANG_VEL) / MAX_ANG_VEL."""
+
+
+def state_dim(state_obs: str) -> int:
+    """Length of one drone's state observation for ``state_obs`` (one of ``STATE_OBS``)."""
+    return {"kin": KIN_DIM, "full": FULL_DIM}[state_obs]
+
 
 def kin_obs(task: str, pos: Array, rpy: Array, vel: Array, ang_vel: Array) -> Array:
     """The 12-dim KIN observation per drone [A, 12] (spec §7.2, MA2CL variant)."""
@@ -60,6 +78,22 @@ def kin_obs(task: str, pos: Array, rpy: Array, vel: Array, ang_vel: Array) -> Ar
         ],
         axis=-1,
     )
+
+
+def full_obs(task: str, pos: Array, quat: Array, rpy: Array, vel: Array, ang_vel: Array, last_rpm: Array,
+             c: CF2X) -> Array:
+    """The paper's state observation per drone [A, 20] ("positions, quaternions, linear velocities,
+    angular velocities, and motor speeds": gym-pybullet-drones' 20-dim state vector).
+
+    [decision] normalised like KIN where KIN has the quantity (position, rpy, velocity); the
+    quaternion as it is; the angular velocity with its magnitude, clip(omega, +-MAX_ANG_VEL) /
+    MAX_ANG_VEL, where KIN keeps only its direction; the last physics step's motor speeds as
+    (rpm - hover) / (max - hover), 0 at the hover and 1 at the maximum.
+    """
+    kin = kin_obs(task, pos, rpy, vel, ang_vel)
+    omega = jnp.clip(ang_vel, -MAX_ANG_VEL, MAX_ANG_VEL) / MAX_ANG_VEL
+    motors = (last_rpm - c.hover_rpm) / (c.max_rpm - c.hover_rpm)
+    return jnp.concatenate([kin[:, :3], quat, kin[:, 3:9], omega, motors], axis=-1)
 
 
 def is_done(physics_steps_before: Array, c: CF2X) -> Array:
