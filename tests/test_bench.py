@@ -45,3 +45,30 @@ def test_scripted_flight_inverts_the_layers_and_aims_at_zero_reward():
         e = envs.make(task, 5, "PID", obs="kin")
         np.testing.assert_allclose(tasks.agent_rewards(task, sf.goals(e)), 0.0, atol=1e-12)
         assert float(np.min(tasks.agent_rewards(task, e.reset(jax.random.PRNGKey(0)).drones.pos))) < -0.1
+
+
+def test_policy_flight_baselines_have_their_closed_forms():
+    """bench/policy_flight.py: the zero action hovers in place on every layer, so its return is
+    the leader's constant -(target_z - z0)^2 per step (the followers share its height: 0), over
+    the episode's steps; the flight statistics count what they say on a made-up flight."""
+    import numpy as np
+
+    import envs
+    from envs.maqc import tasks
+    from envs.maqc.constants import DRONE
+
+    pf = _bench_module("policy_flight")
+    for task, layer in (("flock", "RPM"), ("leader_follower", "DYN")):
+        env = envs.make(task, 3, layer, obs="kin")
+        want = -env.episode_steps * (tasks.LEADER_TARGET[task][2] - DRONE.init_z) ** 2
+        r = pf.constant_flight(env, 0.0)
+        np.testing.assert_allclose(r["return"], want, rtol=1e-4)
+        assert r["low"] == 0.0 and r["inverted"] == 0.0
+        np.testing.assert_allclose(r["leader_z"], DRONE.init_z, atol=1e-4)
+    pos = np.zeros((4, 2, 3))
+    pos[:, 0, 2], pos[:, 1, 2] = [0.01, 0.2, 0.3, 0.5], 1.0  # leader below 0.05 m on 1 step of 4
+    rpy = np.zeros((4, 2, 3))
+    rpy[2:, 1, 0] = 3.0  # the follower rolled over on the last two steps
+    s = pf.flight_stats(pos, rpy, ground=0.05)
+    assert (s["low"], s["inverted"]) == (1 / 8, 2 / 8)
+    np.testing.assert_allclose(s["leader_z"], 0.2525)

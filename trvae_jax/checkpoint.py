@@ -190,9 +190,9 @@ def export_policy(run_dir: str, params, cfg: config_lib.TrainConfig, action_dim:
 def load_policy(path: str, seed_index: int = 0) -> Callable[..., jax.Array]:
     """``act(obs, key=None) -> actions [..., N, A]`` from a policy export (or a run directory).
 
-    ``obs`` is an ``envs`` Observation, or the pixels array [..., N, 48, 64, 4] (the KIN state
-    [..., N, 12] for ``truestate``). Without a key the policy is deterministic (latent mean,
-    mean action); with a key it samples as in training.
+    ``obs`` is an ``envs`` Observation, or the pixels array [..., N, 48, 64, 4] (the state
+    [..., N, S] for ``truestate``: 12 KIN values, 20 with ``env.state_obs="full"``). Without a key
+    the policy is deterministic (latent mean, mean action); with a key it samples as in training.
     """
     from envs.core import Observation
     from trvae_jax.model import make_model
