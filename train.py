@@ -22,7 +22,8 @@ def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--task", default="flock", help="flock or leader-follower")
     ap.add_argument("--agents", type=int, default=4, help="number of drones (agent 0 is the leader)")
-    ap.add_argument("--action", default="PID", help="action layer: PID, DYN or RPM")
+    ap.add_argument("--action", default="PID", help="action layer: PID, DYN or RPM (the paper's cells), or ONE_D_PID, ONE_D_DYN, "
+                    "ONE_D_RPM (one value per drone, the same for its four motors: the original MA2CL configs' default)")
     ap.add_argument("--variant", default="trvae", help=f"representation: {', '.join(variants.names())}")
     ap.add_argument("--preset", default="paper", help=f"named defaults: {', '.join(PRESETS)}")
     ap.add_argument("--num-seeds", type=int, default=1, help="seeds trained in one program (vmapped)")

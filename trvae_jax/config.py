@@ -19,6 +19,7 @@ import types
 import typing
 from typing import Any
 
+from envs.maqc.control import ACTION_LAYERS
 from envs.maqc.options import EnvOptions, MAQCConfig
 from envs.maqc.options import validate as validate_env
 
@@ -400,8 +401,8 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"unknown preset {cfg.preset!r}; known: {', '.join(PRESETS)}")
     _positive_int("agents", cfg.agents)
     _positive_int("num_seeds", cfg.num_seeds)
-    if cfg.action.upper() not in ("PID", "DYN", "RPM"):
-        raise ConfigError(f"unknown action layer {cfg.action!r}; known: PID, DYN, RPM")
+    if str(cfg.action).upper() not in ACTION_LAYERS:
+        raise ConfigError(f"unknown action layer {cfg.action!r}; known: {', '.join(ACTION_LAYERS)}")
     if cfg.env.obs_noise == "none" and tuple(cfg.env.obs_noise_std) != EnvOptions.obs_noise_std:
         raise ConfigError(f"env.obs_noise_std={tuple(cfg.env.obs_noise_std)} is set but env.obs_noise is 'none': "
                           "choose env.obs_noise 'shared' or 'agent', or drop the sigmas")
