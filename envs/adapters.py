@@ -48,7 +48,7 @@ def _spaces(env):
         low, high = np.full((n, d), -1.0, np.float32), np.ones((n, d), np.float32)
         low[:, 2] = 0.0
         if env.cfg.state_obs == "full":
-            low[:, 16:], high[:, 16:] = -np.inf, np.inf  # the env clips no RPM action
+            low[:, tasks.FULL_MOTOR_SPEEDS], high[:, tasks.FULL_MOTOR_SPEEDS] = -np.inf, np.inf
         obs = gym.spaces.Box(low, high, dtype=np.float32)
     act = gym.spaces.Box(-1.0, 1.0, (n, k), np.float32)
     return obs, act

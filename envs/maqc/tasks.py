@@ -51,6 +51,9 @@ FULL_DIM = 20
 """Length of one drone's 'full' observation (position, quaternion, rpy, velocity, angular
 velocity, motor speeds: gym-pybullet-drones' state vector)."""
 
+FULL_MOTOR_SPEEDS = slice(16, 20)
+"""Where ``full_obs`` puts the motor speeds: its only entries without bounds (no RPM action is clipped)."""
+
 MAX_ANG_VEL = 2 * math.pi
 """rad/s: the 'full' observation's angular velocity is clip(omega, +-MAX_ANG_VEL) / MAX_ANG_VEL."""
 
