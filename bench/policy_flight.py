@@ -38,7 +38,8 @@ def flight_stats(pos: np.ndarray, rpy: np.ndarray, ground: float) -> dict:
 
 
 def _episode(env, act):
-    """One deterministic episode of ``act(obs) -> action [A, k]``: team return, positions, rpy."""
+    """One deterministic episode of ``act(obs) -> actions [E, A, k]`` (E = 1): team return, and the
+    positions and Euler angles [T, A, 3]."""
     def record(s):
         return s.drones.pos[0], s.drones.rpy[0]
 
