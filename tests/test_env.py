@@ -155,6 +155,24 @@ def test_hover_rpm_holds_altitude_in_free_flight():
     np.testing.assert_allclose(s.drones.pos, DRONE.init_positions(2), atol=2e-5)
 
 
+@pytest.mark.parametrize("action", ["ONE_D_RPM", "ONE_D_PID"])
+def test_one_d_flight_is_exactly_vertical_so_kin_has_two_nonzero_entries(action):
+    """Equal rotor speeds give zero net torque, so a drone flown by a ONE_D_* layer climbs without
+    any rotation: angular velocity exactly 0 (PyBullet's PYB step gives the same: its moment arms
+    are symmetric), x, y unchanged. Its KIN vector then holds only z / 5 and v_z: what the actor's
+    input LayerNorm reduces to their ratio (``networks.MLPBase``)."""
+    env = envs.make("flock", 2, action, reset_controller=True)
+    s = env.reset(KEY)
+    step = jax.jit(env.step)
+    for _ in range(30):
+        s = step(s, jnp.full((2, 1), 0.5))
+    np.testing.assert_array_equal(s.drones.ang_vel, 0.0)
+    np.testing.assert_array_equal(s.drones.pos[:, :2], np.asarray(DRONE.init_positions(2), np.float32)[:, :2])
+    assert float(s.drones.pos[0, 2]) > DRONE.init_z + 0.05  # it climbed
+    kin = np.asarray(s.obs.state[0])  # the leader, at x = y = 0
+    assert set(np.flatnonzero(kin)) == {2, 8}  # z / 5 and v_z
+
+
 def test_mjx_and_jax_backends_agree_in_free_flight():
     # Open-loop RPMs (the closed PID loop is chaotic and would amplify float32 rounding).
     a = jnp.asarray(np.random.default_rng(0).uniform(-0.3, 0.3, (30, 4, 4)), jnp.float32)

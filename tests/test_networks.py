@@ -98,6 +98,23 @@ def test_actor_critic_heads():
     np.testing.assert_allclose(w.T @ w, 2.0 * np.eye(64), atol=1e-4)
 
 
+def test_input_layernorm_keeps_only_the_ratios_of_a_sparse_state():
+    """The MLPBase's input LayerNorm is scale-invariant (LN(c x) = LN(x) up to its epsilon): a
+    climbing leader's KIN vector (only z / 5 and v_z non-zero) at twice the height and speed gives
+    the same features, so the height cannot be read; ``feature_norm=False`` keeps the scale once the
+    first layer has a bias (at init every bias is 0 and ReLU-LayerNorm layers are scale-invariant too)."""
+    x = np.zeros((1, 12), np.float32)
+    x[0, 2], x[0, 8] = 0.1, 0.4  # z = 0.5 m, v_z = 0.4 m/s
+    for norm in (True, False):
+        base = nets.MLPBase(feature_norm=norm)
+        p = base.init(KEY, jnp.asarray(x))
+        assert ("feature_norm" in p["params"]) == norm
+        bias = np.random.default_rng(0).normal(0.0, 0.1, 64).astype(np.float32)  # as a trained net has
+        p = {"params": {**p["params"], "fc0": {**p["params"]["fc0"], "bias": jnp.asarray(bias)}}}
+        gap = float(jnp.max(jnp.abs(base.apply(p, jnp.asarray(2 * x)) - base.apply(p, jnp.asarray(x)))))
+        assert (gap < 1e-2) if norm else (gap > 0.1), (norm, gap)
+
+
 def test_pixel_mappo_nets():
     pa = nets.PixelActor(action_dim=4)
     p = pa.init(KEY, IMG)

@@ -69,3 +69,13 @@ def test_truestate_nets_are_built_for_the_envs_state_vector(state_obs):
     params = model.make_model(cfg, 3).init(jax.random.PRNGKey(0))
     assert params["actor"]["params"]["base"]["feature_norm"]["scale"].shape == spec.state.shape[1:]
     assert params["critic"]["params"]["base"]["feature_norm"]["scale"].shape == spec.global_state.shape[1:]
+
+
+@pytest.mark.parametrize("variant", ["truestate", "trvae"])
+def test_feature_norm_option_reaches_the_actor_and_the_critic(variant):
+    """``ppo.feature_norm=False`` drops the input LayerNorm of both MLPs (the default keeps it)."""
+    for norm in (True, False):
+        cfg = config.make_config("cpu-smoke", variant=variant, agents=2, ppo={"feature_norm": norm})
+        params = model.make_model(cfg, 3).init(jax.random.PRNGKey(0))
+        for net in ("actor", "critic"):
+            assert ("feature_norm" in params[net]["params"]["base"]) == norm, (variant, net, norm)

@@ -56,6 +56,11 @@ class PPOConfig:
     action_std_init: float = 0.0
     """Initial std of the Gaussian policy, in (0, 0.5) (std = 0.5 sigmoid(rho)); 0 keeps the paper
     preset's rho0 = 1 (std0 = 0.3655, MA2CL's drone config). An exploration ablation, not a preset."""
+    feature_norm: bool = True
+    """LayerNorm on the inputs of the actor's and critic's MLPs (on-policy's
+    ``use_feature_normalization``, True in MAPPO and MA2CL). It is scale-invariant, so a state with
+    few non-zero entries loses its magnitude: on the ONE_D_* layers the leader sees only the ratio
+    of its height to its vertical speed (docs/results.md). False is an ablation, not a preset."""
 
     @property
     def batch_pairs(self) -> int:

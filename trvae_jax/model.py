@@ -116,9 +116,16 @@ def ppo_model(cfg: TrainConfig, *, init, policy, critic, features, groups, expor
     return Model(init, act, value, loss, groups, export_groups, posterior, encoder_terms)
 
 
+def mlp_nets(cfg: TrainConfig, action_dim: int) -> tuple[networks.Actor, networks.Critic]:
+    """The shared actor and the central critic on state or latent vectors, as ``cfg.ppo`` sets them."""
+    pc = cfg.ppo
+    return (networks.Actor(action_dim, std0=pc.action_std_init, feature_norm=pc.feature_norm),
+            networks.Critic(feature_norm=pc.feature_norm))
+
+
 @register("truestate", observation="kin", doc="MAPPO on the KIN state (spec §3.7)")
 def make_truestate(cfg: TrainConfig, action_dim: int) -> Model:
-    actor, critic_net = networks.Actor(action_dim, std0=cfg.ppo.action_std_init), networks.Critic()
+    actor, critic_net = mlp_nets(cfg, action_dim)
 
     dim = state_dim(cfg.env.state_obs)
 
@@ -192,7 +199,7 @@ def make_latent(cfg: TrainConfig, action_dim: int, *, head: str, trust_region: b
     rc, pc = cfg.repr, cfg.ppo
     encoder = networks.NatureEncoder(head, rc.latent_dim, rc.log_sigma_min, rc.log_sigma_max, dtype=cfg.compute_dtype)
     decoder = networks.NatureDecoder(dtype=cfg.compute_dtype)
-    actor, critic_net = networks.Actor(action_dim, std0=cfg.ppo.action_std_init), networks.Critic()
+    actor, critic_net = mlp_nets(cfg, action_dim)
     d = rc.latent_dim
 
     def init(key, num_agents=cfg.agents):

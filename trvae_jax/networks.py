@@ -162,14 +162,21 @@ class NatureDecoder(nn.Module):
 
 
 class MLPBase(nn.Module):
-    """on-policy MLPBase (layer_N = 2): LayerNorm(in), then 3 x (Dense 64, ReLU, LayerNorm)."""
+    """on-policy MLPBase (layer_N = 2): LayerNorm(in), then 3 x (Dense 64, ReLU, LayerNorm).
+
+    ``feature_norm=False`` drops the input LayerNorm (on-policy's ``use_feature_normalization``).
+    That LayerNorm is scale-invariant: an input with few non-zero entries keeps only their ratios,
+    so a drone flying straight up (KIN: only z and v_z non-zero) cannot read its height from it.
+    """
 
     hidden: int = 64
     layers: int = 2
+    feature_norm: bool = True
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        x = nn.LayerNorm(epsilon=1e-5, name="feature_norm")(x)
+        if self.feature_norm:
+            x = nn.LayerNorm(epsilon=1e-5, name="feature_norm")(x)
         for i in range(self.layers + 1):
             x = nn.LayerNorm(epsilon=1e-5, name=f"ln{i}")(nn.relu(_dense(self.hidden, name=f"fc{i}")(x)))
         return x
@@ -203,19 +210,24 @@ class Actor(nn.Module):
     std_param: Literal["sigmoid", "exp"] = "sigmoid"
     std0: float = 0.0
     """Initial std (``GaussianStd``); 0 = the parameterisation's default."""
+    feature_norm: bool = True
+    """The input LayerNorm of its ``MLPBase``."""
 
     @nn.compact
     def __call__(self, x: Array) -> tuple[Array, Array]:
-        mean = _dense(self.action_dim, 0.01, name="mean")(MLPBase(name="base")(x))
+        mean = _dense(self.action_dim, 0.01, name="mean")(MLPBase(feature_norm=self.feature_norm, name="base")(x))
         return mean, GaussianStd(self.action_dim, self.std_param, self.std0, name="std")()
 
 
 class Critic(nn.Module):
     """Centralised value on the concatenated agents' inputs [..., N * d] -> [...]."""
 
+    feature_norm: bool = True
+    """The input LayerNorm of its ``MLPBase``."""
+
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        return _dense(1, 1.0, name="value")(MLPBase(name="base")(x))[..., 0]
+        return _dense(1, 1.0, name="value")(MLPBase(feature_norm=self.feature_norm, name="base")(x))[..., 0]
 
 
 class PixelActor(nn.Module):
