@@ -470,3 +470,20 @@ def validate(cfg: TrainConfig) -> None:
             f"num_envs={cfg.ppo.num_envs} x agents={cfg.agents} x 48x64x4 bytes x num_seeds={cfg.num_seeds}), "
             f"more than the {budget / 1e9:.1f} GB budget: lower ppo.num_envs or ppo.num_steps"
         )
+    if not cfg.ppo.feature_norm and not _has_input_layernorm(cfg):
+        raise ConfigError(f"ppo.feature_norm=False drops the input LayerNorm of the state/latent MLPs, which variant "
+                          f"{cfg.variant!r} does not have (its actor and critic are not networks.Actor / networks.Critic)")
+
+
+def _has_input_layernorm(cfg: TrainConfig) -> bool:
+    """Does ``cfg.variant``'s model hold an MLP input LayerNorm (``networks.MLPBase``) that
+    ``ppo.feature_norm`` switches? Read from its parameter shapes, not from the variant's name."""
+    import jax
+
+    from envs.maqc.control import ACTION_SIZE
+    from trvae_jax.model import make_model
+
+    model = make_model(dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, feature_norm=True)),
+                       ACTION_SIZE[str(cfg.action).upper()])
+    shapes = jax.eval_shape(model.init, jax.random.PRNGKey(0))
+    return any("feature_norm" in jax.tree_util.keystr(path) for path, _ in jax.tree_util.tree_leaves_with_path(shapes))
