@@ -231,8 +231,12 @@ def _mean_band(curves: list[dict], xkey: str, ykey: str) -> tuple[np.ndarray, np
     return grid, np.nanmean(ys, 0), np.nanstd(ys, 0)
 
 
+RETURN_LINTHRESH = 10.0  # the return axes' symlog: linear within +-10, logarithmic beyond
+
+
 def plot_cells(summaries: list[dict], out_dir: str) -> list[str]:
-    """Fig. 5-style return vs env steps per cell (seed mean, band = std), one PNG per cell."""
+    """Fig. 5-style return vs env steps per cell (seed mean, band = std), one PNG per cell, on a
+    symlog return axis (the paper's are linear, but its curves have no crashed-iteration spikes)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -250,12 +254,19 @@ def plot_cells(summaries: list[dict], out_dir: str) -> list[str]:
                     continue
                 grid, m, sd = _mean_band(curves, "env_steps", ykey)
                 ax.plot(grid, m, label=f"{method} ({len(curves)})")
-                ax.fill_between(grid, m - sd, m + sd, alpha=0.2)
+                seen = np.concatenate([np.asarray(c[ykey], float) for c in curves])
+                lo, hi = np.nanmin(seen), np.nanmax(seen)  # the band stays within the returns seen
+                ax.fill_between(grid, np.clip(m - sd, lo, hi), np.clip(m + sd, lo, hi), alpha=0.2)
         for ax, title in zip(axes, ("training-episode return", "deterministic eval return")):
             ax.set_title(f"{cell}: {title}")
             ax.set_xlabel("env steps")
-        axes[1].legend(fontsize=7)
-        fig.tight_layout()
+            # Returns span -1 (a flying warm start) to -10^4 (a single crashed iteration): on a linear
+            # axis one spike flattens every other curve. symlog is linear within +-10, log beyond.
+            ax.set_yscale("symlog", linthresh=RETURN_LINTHRESH)
+            ax.grid(True, which="major", alpha=0.3)
+        handles, labels = axes[1].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=7, frameon=False)
+        fig.tight_layout(rect=(0, 0.04 * ((len(labels) + 1) // 2) + 0.02, 1, 1))
         path = os.path.join(out_dir, f"results_{cell}.png")
         fig.savefig(path, dpi=90)
         plt.close(fig)
