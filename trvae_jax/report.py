@@ -234,6 +234,22 @@ def _mean_band(curves: list[dict], xkey: str, ykey: str) -> tuple[np.ndarray, np
 RETURN_LINTHRESH = 10.0  # the return axes' symlog: linear within +-10, logarithmic beyond
 
 
+def _return_curve(ax, x, m, sd, seen, label: str) -> None:
+    """A seed-mean return curve with its std band, clipped to the returns ``seen`` (the band of a
+    curve with one crashed seed would otherwise reach far past any return a seed had)."""
+    seen = np.asarray(seen, float)
+    lo, hi = np.nanmin(seen), np.nanmax(seen)
+    ax.plot(x, m, label=label)
+    ax.fill_between(x, np.clip(m - sd, lo, hi), np.clip(m + sd, lo, hi), alpha=0.2)
+
+
+def _return_axis(ax) -> None:
+    """Returns span -1 (a flying warm start) to -10^4 (a single crashed iteration): on a linear
+    axis one spike flattens every other curve. symlog is linear within +-RETURN_LINTHRESH, log beyond."""
+    ax.set_yscale("symlog", linthresh=RETURN_LINTHRESH)
+    ax.grid(True, which="major", alpha=0.3)
+
+
 def plot_cells(summaries: list[dict], out_dir: str) -> list[str]:
     """Fig. 5-style return vs env steps per cell (seed mean, band = std), one PNG per cell, on a
     symlog return axis (the paper's are linear, but its curves have no crashed-iteration spikes)."""
@@ -253,17 +269,11 @@ def plot_cells(summaries: list[dict], out_dir: str) -> list[str]:
                 if not curves:
                     continue
                 grid, m, sd = _mean_band(curves, "env_steps", ykey)
-                ax.plot(grid, m, label=f"{method} ({len(curves)})")
-                seen = np.concatenate([np.asarray(c[ykey], float) for c in curves])
-                lo, hi = np.nanmin(seen), np.nanmax(seen)  # the band stays within the returns seen
-                ax.fill_between(grid, np.clip(m - sd, lo, hi), np.clip(m + sd, lo, hi), alpha=0.2)
+                _return_curve(ax, grid, m, sd, np.concatenate([c[ykey] for c in curves]), f"{method} ({len(curves)})")
         for ax, title in zip(axes, ("training-episode return", "deterministic eval return")):
             ax.set_title(f"{cell}: {title}")
             ax.set_xlabel("env steps")
-            # Returns span -1 (a flying warm start) to -10^4 (a single crashed iteration): on a linear
-            # axis one spike flattens every other curve. symlog is linear within +-10, log beyond.
-            ax.set_yscale("symlog", linthresh=RETURN_LINTHRESH)
-            ax.grid(True, which="major", alpha=0.3)
+            _return_axis(ax)
         handles, labels = axes[1].get_legend_handles_labels()
         fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=7, frameon=False)
         fig.tight_layout(rect=(0, 0.04 * ((len(labels) + 1) // 2) + 0.02, 1, 1))
@@ -363,9 +373,12 @@ def plot_extra(summaries: list[dict], out_dir: str) -> list[str]:
         fig, ax = plt.subplots(figsize=(5.5, 3.6))
         for (c, method, card), (t, m, sd, n) in wall.items():
             if c == cell:
-                ax.plot(t, m, label=f"{method} ({n}, {card})")
-                ax.fill_between(t, m - sd, m + sd, alpha=0.2)
+                seen = np.concatenate([s["wall_curve"]["train_return"] for s in summaries
+                                       if (s["cell"], s["method"], s.get("card") or "?") == (c, method, card)
+                                       and s.get("wall_curve", {}).get("wall_s")])
+                _return_curve(ax, t, m, sd, seen, f"{method} ({n}, {card})")
         ax.set(title=f"{cell}: training-episode return vs wall-clock", xlabel="minutes (compile included)")
+        _return_axis(ax)
         ax.legend(fontsize=6)
         save(fig, f"results_{cell}_wall.png")
     post = posterior_curves(summaries)
