@@ -252,7 +252,7 @@ def _return_axis(ax) -> None:
 
 def plot_cells(summaries: list[dict], out_dir: str) -> list[str]:
     """Fig. 5-style return vs env steps per cell (seed mean, band = std), one PNG per cell, on a
-    symlog return axis (the paper's are linear, but its curves have no crashed-iteration spikes)."""
+    symlog return axis (``_return_axis``)."""
     import matplotlib
 
     matplotlib.use("Agg")
