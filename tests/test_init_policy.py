@@ -54,6 +54,22 @@ def test_started_seeds_hold_the_exported_actor_and_a_fresh_critic(tmp_path):
         np.testing.assert_array_equal(a, np.repeat(b, 3, axis=0))
 
 
+def test_an_explicit_initial_std_replaces_the_exported_one(tmp_path):
+    """``ppo.action_std_init`` > 0 is this run's exploration setting: the started actor explores at
+    that std (closed form: std = 0.5 sigmoid(rho)) with every other exported weight kept; 0 keeps the
+    export's own std."""
+    d, exported = _export(tmp_path, "one", _cfg())
+    tiny = {"num_envs": 2, "num_steps": 8, "ppo_epoch": 1, "num_mini_batch": 2}
+    for std0 in (0.1, 0.0):
+        cfg = _cfg(init_policy=d, ppo={**tiny, "action_std_init": std0})
+        actor = make_train(cfg).init_seeds(seed_keys(cfg), checkpoint.policy_starts(cfg, 1)).train.params["actor"]
+        rho, rho_exported = np.asarray(actor["params"]["std"]["rho"]), np.asarray(exported["actor"]["params"]["std"]["rho"])
+        want = 0.1 if std0 else 0.5 / (1.0 + np.exp(-rho_exported))
+        np.testing.assert_allclose(0.5 / (1.0 + np.exp(-rho)), want, rtol=1e-5)
+        mean_kernel = actor["params"]["mean"]["kernel"]
+        np.testing.assert_array_equal(np.asarray(mean_kernel), np.asarray(exported["actor"]["params"]["mean"]["kernel"]))
+
+
 def test_an_export_that_does_not_fit_is_refused_by_name(tmp_path):
     dyn, _ = _export(tmp_path, "dyn", _cfg(action="DYN"))
     with pytest.raises(checkpoint.CheckpointError, match="acts on the DYN layer; this run's layer is PID"):

@@ -62,7 +62,7 @@ class PPOConfig:
     action_std_init: float = 0.0
     """Initial std of the Gaussian policy: 0 keeps the parameterisation's own start (see
     ``std_param``), else the std starts here (in (0, 0.5) for "sigmoid"). An exploration ablation,
-    not a preset."""
+    not a preset. With ``init_policy`` 0 keeps the export's std and a value > 0 replaces it."""
     feature_norm: bool = True
     """LayerNorm on the inputs of the actor's and critic's MLPs (on-policy's
     ``use_feature_normalization``, True in MAPPO and MA2CL). It is scale-invariant, so a state with
@@ -163,7 +163,8 @@ class TrainConfig:
     (the actor; encoder + actor for the image variants) start training instead of the fresh
     init: fine-tuning, or a warm start such as ``bench/script_clone.py``'s behaviour clone.
     Everything else (critic, decoder, optimiser, value normaliser) starts fresh. An export of one
-    seed starts every seed; one of several starts seed ``s`` from its own seed ``s``. "" = fresh."""
+    seed starts every seed; one of several starts seed ``s`` from its own seed ``s``. "" = fresh.
+    ``ppo.action_std_init`` > 0 restarts the exported actor's std at that value."""
     precision: str = "fp32"
     """'fp32', or 'bf16': the image networks' convolutions and large matmuls compute in bfloat16
     (``networks``: parameters, optimiser state, outputs and losses stay float32). The default stays

@@ -108,6 +108,12 @@ def _obs_batch(obs) -> dict:
     return {"state": obs.state, "global_state": obs.global_state}
 
 
+def _with_std(actor, fresh_actor):
+    """``actor`` with its ``GaussianStd`` parameters (the ``std`` module's) taken from ``fresh_actor``."""
+    return jax.tree_util.tree_map_with_path(
+        lambda path, a, f: f if any(getattr(k, "key", None) == "std" for k in path) else a, actor, fresh_actor)
+
+
 def make_train(cfg: TrainConfig) -> Trainer:
     validate(cfg)
     env = make_env(cfg)
@@ -136,7 +142,12 @@ def make_train(cfg: TrainConfig) -> Trainer:
             k_params, k_aux = jax.random.split(k_params)
         params = model.init(k_params, n)
         if start is not None:
+            fresh_actor = params["actor"]
             params = {**params, **start}
+            if cfg.ppo.action_std_init > 0 and "actor" in start:
+                # An explicit initial std is this run's setting, not the export's: the started actor
+                # keeps every exported weight but explores with the std this config asks for.
+                params["actor"] = _with_std(params["actor"], fresh_actor)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, e))
         train = TrainState(
             params=params,
