@@ -288,13 +288,19 @@ def wall_clock_curves(summaries: list[dict]) -> dict:
     """Fig. 1's data: {(cell, method, card): (minutes, seed mean, seed std, seeds)} of the
     training-episode return against the run's wall-clock time (compile included)."""
     out = {}
-    for key in sorted({(s["cell"], s["method"], s.get("card") or "?") for s in summaries}):
-        curves = [s["wall_curve"] for s in summaries if (s["cell"], s["method"], s.get("card") or "?") == key
-                  and s.get("wall_curve", {}).get("wall_s")]
-        if curves:
-            t, m, sd = _mean_band(curves, "wall_s", "train_return")
-            out[key] = (t / 60.0, m, sd, len(curves))
+    for key, curves in _wall_curves_by_run_kind(summaries).items():
+        t, m, sd = _mean_band(curves, "wall_s", "train_return")
+        out[key] = (t / 60.0, m, sd, len(curves))
     return out
+
+
+def _wall_curves_by_run_kind(summaries: list[dict]) -> dict:
+    """{(cell, method, card): [the seeds' wall-clock curves]}, for the keys that have any."""
+    out = {}
+    for s in summaries:
+        if s.get("wall_curve", {}).get("wall_s"):
+            out.setdefault((s["cell"], s["method"], s.get("card") or "?"), []).append(s["wall_curve"])
+    return dict(sorted(out.items()))
 
 
 def posterior_curves(summaries: list[dict]) -> dict:
@@ -368,14 +374,12 @@ def plot_extra(summaries: list[dict], out_dir: str) -> list[str]:
         plt.close(fig)
         paths.append(path)
 
-    wall = wall_clock_curves(summaries)
+    wall, wall_raw = wall_clock_curves(summaries), _wall_curves_by_run_kind(summaries)
     for cell in sorted({k[0] for k in wall}):
         fig, ax = plt.subplots(figsize=(5.5, 3.6))
         for (c, method, card), (t, m, sd, n) in wall.items():
             if c == cell:
-                seen = np.concatenate([s["wall_curve"]["train_return"] for s in summaries
-                                       if (s["cell"], s["method"], s.get("card") or "?") == (c, method, card)
-                                       and s.get("wall_curve", {}).get("wall_s")])
+                seen = np.concatenate([w["train_return"] for w in wall_raw[(c, method, card)]])
                 _return_curve(ax, t, m, sd, seen, f"{method} ({n}, {card})")
         ax.set(title=f"{cell}: training-episode return vs wall-clock", xlabel="minutes (compile included)")
         _return_axis(ax)
