@@ -14,6 +14,7 @@ import math
 import os
 import subprocess
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import jax
@@ -133,6 +134,12 @@ class _Point(NamedTuple):
 _RUN_FILES = ("config.json", "metrics.jsonl", "checkpoints", "policy", "sweep.json")
 
 
+def _compile_timed(fn, *args):
+    """``fn`` (jitted) compiled for ``args``, and the seconds that took."""
+    t0 = time.perf_counter()
+    return fn.lower(*args).compile(), time.perf_counter() - t0
+
+
 def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = False, quiet: bool = False,
         overwrite: bool = False, sweep: sweep_lib.Sweep | None = None) -> dict:
     """Train ``cfg``; returns a summary dict (final metrics, eval returns, timings).
@@ -227,13 +234,21 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
                 "train_s": 0.0, "iterations": start_it, "runner": runner, "complete": True}
     boards = [_Board(p.dir, cfg.log.tensorboard and main) for p in points]
     eval_keys = parallel.replicate(jnp.tile(jax.random.split(jax.random.PRNGKey(cfg.seed + 10_000), k), (len(points), 1)), prog)
-    say(f"compiling the training chunk ({per_chunk} iterations; on a CPU this takes a minute or more) ...")
+    say(f"compiling the training chunk ({per_chunk} iterations; on a CPU this takes a minute or more)"
+        + (" and the evaluation beside it" if cfg.log.eval_every else "") + " ...")
     t0 = time.perf_counter()
-    compiled = trainer.chunk.lower(runner).compile()
-    compile_s = time.perf_counter() - t0
-    say(f"compiled the training chunk ({per_chunk} iterations) in {compile_s:.1f} s")
+    # The evaluation compiles in a second thread while the chunk compiles (XLA releases the GIL):
+    # on a fresh machine each takes about a minute, and the first evaluation would wait for its own.
+    with ThreadPoolExecutor(1) as pool:
+        eval_future = pool.submit(_compile_timed, trainer.evaluate, runner.train.params, eval_keys) if cfg.log.eval_every else None
+        compiled = trainer.chunk.lower(runner).compile()
+        compile_s = time.perf_counter() - t0
+        evaluate, eval_compile_s = eval_future.result() if eval_future else (None, 0.0)
+    both_s = time.perf_counter() - t0
+    say(f"compiled the training chunk ({per_chunk} iterations) in {compile_s:.1f} s"
+        + (f", the evaluation in {eval_compile_s:.1f} s beside it ({both_s:.1f} s for both)" if evaluate else ""))
 
-    summary: dict = {"compile_s": compile_s, "run_dir": run_dir}
+    summary: dict = {"compile_s": compile_s, "eval_compile_s": eval_compile_s, "compile_both_s": both_s, "run_dir": run_dir}
     wall0 = time.perf_counter()
     chunk_times = []
     last, eval_ret = {}, None
@@ -289,7 +304,7 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
         done = it >= planned
         if cfg.log.eval_every and (done or (it // cfg.log.eval_every) != ((it - per_chunk) // cfg.log.eval_every)):
             te = time.perf_counter()
-            ret = np.asarray(parallel.to_host(trainer.evaluate(runner.train.params, eval_keys)))  # [members, episodes]
+            ret = np.asarray(parallel.to_host(evaluate(runner.train.params, eval_keys)))  # [members, episodes]
             eval_ret = ret.mean(axis=1)
             eval_s = time.perf_counter() - te
             for p, board in zip(points, boards):
