@@ -47,10 +47,10 @@ g_solver() {
   done
 }
 g_members() {
-  # members in one program (issue 13's sweep target: 5 seeds <= 1.5x one seed's wall-clock; the
-  # 1-member figure is the solver_loop=while line of the solver group)
-  for k in 5 10 40; do
-    run 150 python3 bench/train_throughput.py --variant trvae --num-seeds "$k" | tail -1
+  # members in one program (issue 13's sweep target: 5 seeds <= 1.5x one seed's wall-clock), one
+  # seed first so that the ratios come from one call on one card
+  for k in 1 5 10 40; do
+    run 130 python3 bench/train_throughput.py --variant trvae --num-seeds "$k" | tail -1
   done
 }
 g_learner() {
