@@ -114,7 +114,9 @@ def test_step_batch_equals_vmap_step_in_and_out_of_phase():
     s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), 3))
     s = s.replace(step=jnp.array([0, 0, 1], jnp.int32))  # env 2 out of phase
     a = 0.5 * jax.random.normal(jax.random.PRNGKey(2), (5, 3, 2, 3))
-    batch, single = jax.jit(env.step_batch), jax.jit(jax.vmap(env.step))
+    # Each compiled once; the loop runs the executables whose HLO is read below.
+    batch = jax.jit(env.step_batch).lower(s, a[0]).compile()
+    single = jax.jit(jax.vmap(env.step)).lower(s, a[0]).compile()
     sb = sv = s
     for t in range(5):
         sb, sv = batch(sb, a[t]), single(sv, a[t])
@@ -122,8 +124,8 @@ def test_step_batch_equals_vmap_step_in_and_out_of_phase():
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert int(sb.step[0]) == 5 and bool((sb.frame[0] != s.frame[0]).any())
     # The render sits in a real branch (skipped on hold steps); vmap(step) has none (a select).
-    assert "conditional" not in single.lower(s, a[0]).compile().as_text()
-    assert "conditional" in batch.lower(s, a[0]).compile().as_text()
+    assert "conditional" not in single.as_text()
+    assert "conditional" in batch.as_text()
 
 
 def test_step_batch_branch_survives_an_outer_named_vmap():
