@@ -374,10 +374,10 @@ def test_fixed_newton_loop_gives_the_while_loops_iterates_with_no_unbounded_loop
             s = env.step_batch(s, a)
             return s, (s.drones.pos, s.contact)
 
-        run = jax.jit(lambda s, a, body=body: jax.lax.scan(body, s, a)[1])
+        run = jax.jit(lambda s, a, body=body: jax.lax.scan(body, s, a)[1]).lower(s, act).compile()
         out[loop] = [np.asarray(x) for x in run(s, act)]
-        hlo = jax.jit(env.step_batch).lower(s, act[0]).compile().as_text()
-        whiles = [ln for ln in hlo.splitlines() if re.search(r"= .*? while\(", ln)]
+        # The scan over steps has a known trip count; only the Newton loop can lack one.
+        whiles = [ln for ln in run.as_text().splitlines() if re.search(r"= .*? while\(", ln)]
         loops[loop] = sum("known_trip_count" not in ln for ln in whiles)
     assert out["while"][1].mean() > 0.05  # drones were on the ground in a good share of the steps
     np.testing.assert_array_equal(out["fixed"][1], out["while"][1])
