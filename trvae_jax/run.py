@@ -237,8 +237,8 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
     say(f"compiling the training chunk ({per_chunk} iterations; on a CPU this takes a minute or more)"
         + (" and the evaluation beside it" if cfg.log.eval_every else "") + " ...")
     t0 = time.perf_counter()
-    # The evaluation compiles in a second thread while the chunk compiles (XLA releases the GIL):
-    # on a fresh machine each takes about a minute, and the first evaluation would wait for its own.
+    # The evaluation compiles in a second thread while the chunk compiles (XLA releases the GIL),
+    # so that a fresh machine's first evaluation does not wait for a compile of its own.
     with ThreadPoolExecutor(1) as pool:
         eval_future = pool.submit(_compile_timed, trainer.evaluate, runner.train.params, eval_keys) if cfg.log.eval_every else None
         compiled = trainer.chunk.lower(runner).compile()
