@@ -8,6 +8,10 @@
 # only, into $OUT/NAME.tgz, split into NAME.tgz.part-00, -01, ... of 15 MB when larger (the device
 # tool returns files of at most 16 MB: a 5-seed TRVAE run dir packs to about 20 MB). Put the parts
 # (or the one archive) in runs/carry/ here and carry that folder: the next call joins and resumes it.
+# The GPU's XLA compilation cache travels the same way: the call packs .jax_cache into
+# $OUT/jax-cache-gpu.tgz (when under 15 MB) and unpacks runs/carry/jax-cache-gpu.tgz before training,
+# so that a fresh machine skips XLA's compile of programs an earlier machine compiled (the cache is
+# keyed by program, card and jax version: entries of another card are simply not used).
 set -u
 name=$1 limit=$2; shift 2
 t0=$SECONDS
@@ -18,6 +22,7 @@ export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
 # The run dir's config.json names the copied tree's commit: .commit, written here before the call
 # (git rev-parse --short HEAD > .commit); the copy's own .git may name an older one.
 [ -s .commit ] && export TRVAE_JAX_COMMIT=$(cat .commit)
+[ -f runs/carry/jax-cache-gpu.tgz ] && { mkdir -p .jax_cache && tar xzf runs/carry/jax-cache-gpu.tgz -C .jax_cache --skip-old-files; }
 dir=runs/$name
 if [ ! -d "$dir/checkpoints" ] && ls runs/carry/"$name".tgz* >/dev/null 2>&1; then
   if [ -f "runs/carry/$name.tgz" ]; then tar xzf "runs/carry/$name.tgz" -C runs || exit 1
@@ -33,6 +38,8 @@ if [ -n "${OUT:-}" ]; then
   if [ "$(stat -c %s "$OUT/$name.tgz")" -gt "${PART_BYTES:-15000000}" ]; then
     split -b "${PART_BYTES:-15000000}" -d "$OUT/$name.tgz" "$OUT/$name.tgz.part-" && rm "$OUT/$name.tgz"
   fi
+  tar czf "$OUT/jax-cache-gpu.tgz" -C .jax_cache . 2>/dev/null
+  [ "$(stat -c %s "$OUT/jax-cache-gpu.tgz" 2>/dev/null || echo 0)" -le 15000000 ] || rm -f "$OUT/jax-cache-gpu.tgz"
   ls -la "$OUT"
 fi
 exit $rc
