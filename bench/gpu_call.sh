@@ -11,7 +11,9 @@
 # The GPU's XLA compilation cache travels the same way: the call packs .jax_cache into
 # $OUT/jax-cache-gpu.tgz (when under 15 MB) and unpacks runs/carry/jax-cache-gpu.tgz before training,
 # so that a fresh machine skips XLA's compile of programs an earlier machine compiled (the cache is
-# keyed by program, card and jax version: entries of another card are simply not used).
+# keyed by program, card and jax version: entries of another card are simply not used). A call
+# carries at most 64 MiB, .whl 34 MB of it: leave the cache out of runs/carry when a run's parts
+# need the room.
 set -u
 name=$1 limit=$2; shift 2
 t0=$SECONDS
