@@ -125,3 +125,26 @@ def test_script_clone_fits_a_map_the_actor_can_represent_and_refuses_a_taken_out
     p = subprocess.run([sys.executable, str(ROOT / "bench" / "script_clone.py"), "--out", str(tmp_path / "taken")],
                        capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert p.returncode == 2 and "already holds a policy export" in p.stderr, p.stderr[-2000:]
+
+
+def test_jaxpr_census_counts_scans_by_length_whiles_once_and_the_largest_branch():
+    """bench/jaxpr_census.py on a program whose counts are known: a scan of 3 over 2 equations
+    (6), a while loop whose predicate and body hold 1 + 2 (3, one loop), a cond whose branches
+    hold 1 and 3 (3) and its index's 2 (the comparison and its cast): 14 equations, all
+    attributed to this file."""
+    import jax
+    import jax.numpy as jnp
+
+    census = _bench_module("jaxpr_census").census
+
+    def f(x):
+        x = jax.lax.scan(lambda c, _: (jnp.sin(c) * 2.0, None), x, None, length=3)[0]  # sin, mul
+        x = jax.lax.while_loop(lambda c: c[1] < 4, lambda c: (jnp.cos(c[0]), c[1] + 1), (x, 0))[0]  # lt; cos, add
+        x = jax.lax.cond(x > 0, lambda y: -y, lambda y: jnp.exp(jnp.sin(y)) + 1.0, x)  # neg | sin, exp, add
+        return x
+
+    by_source, by_prim, loops = census(jax.make_jaxpr(f)(1.0).jaxpr)
+    assert by_prim["sin"] == 3 + 1 and by_prim["mul"] == 3 and by_prim["cos"] == 1 and by_prim["neg"] == 0
+    assert loops.total() == 1
+    assert by_source.total() == 6 + 3 + 3 + 2 and by_prim["gt"] == by_prim["convert_element_type"] == 1
+    assert all(src.startswith("tests/test_bench.py") for src in by_source), by_source
