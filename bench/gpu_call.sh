@@ -40,8 +40,9 @@ if [ -n "${OUT:-}" ]; then
   if [ "$(stat -c %s "$OUT/$name.tgz")" -gt "${PART_BYTES:-15000000}" ]; then
     split -b "${PART_BYTES:-15000000}" -d "$OUT/$name.tgz" "$OUT/$name.tgz.part-" && rm "$OUT/$name.tgz"
   fi
-  tar czf "$OUT/jax-cache-gpu.tgz" -C .jax_cache . 2>/dev/null
-  [ "$(stat -c %s "$OUT/jax-cache-gpu.tgz" 2>/dev/null || echo 0)" -le 15000000 ] || rm -f "$OUT/jax-cache-gpu.tgz"
+  if [ -d .jax_cache ] && tar czf "$OUT/jax-cache-gpu.tgz" -C .jax_cache .; then
+    [ "$(stat -c %s "$OUT/jax-cache-gpu.tgz")" -le 15000000 ] || rm -f "$OUT/jax-cache-gpu.tgz"
+  else rm -f "$OUT/jax-cache-gpu.tgz"; fi
   ls -la "$OUT"
 fi
 exit $rc
