@@ -62,8 +62,9 @@ def census(jaxpr, mult=1, out=None):
         elif name == "scan":
             census(subs[0], mult * eqn.params["length"], out)
         elif name == "cond":  # the largest branch: one of them runs
-            sizes = [census(s, mult)[0].total() for s in subs]
-            census(subs[max(range(len(subs)), key=sizes.__getitem__)], mult, out)
+            largest = max((census(s, mult) for s in subs), key=lambda c: c[0].total())
+            for mine, theirs in zip(out, largest):
+                mine.update(theirs)
         else:  # while (cond and body once each), pjit, custom_jvp/vjp, ...
             if name == "while":
                 loops[_source(eqn)] += mult
