@@ -71,9 +71,10 @@ def conv2d(x: Array, w: Array, stride: int = 1, pad: int = 0) -> Array:
                                       default=functools.partial(_conv_xla, stride=stride, pad=pad))
 
 
-class Conv(nn.Module):
-    """``nn.Conv`` (VALID, square kernel and stride; same parameters ``kernel`` [k, k, in, f] and
-    ``bias`` [f], same leading batch dimensions and ``dtype`` casts) computed by ``conv2d``."""
+class _ConvLayer(nn.Module):
+    """The fields both convolution layers take: output ``features``, a square ``kernel`` and
+    ``stride``, flax's initialisers, and ``dtype``, the compute dtype (None: as the input and the
+    float32 kernel)."""
 
     features: int
     kernel: int
@@ -81,6 +82,11 @@ class Conv(nn.Module):
     kernel_init: Callable = nn.initializers.lecun_normal()
     bias_init: Callable = nn.initializers.zeros
     dtype: Any = None
+
+
+class Conv(_ConvLayer):
+    """``nn.Conv`` (VALID, square kernel and stride; same parameters ``kernel`` [k, k, in, f] and
+    ``bias`` [f], same leading batch dimensions and ``dtype`` casts) computed by ``conv2d``."""
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
@@ -145,24 +151,16 @@ class NatureEncoder(nn.Module):
         return mu, lo + 0.5 * (hi - lo) * (jnp.tanh(s) + 1.0)
 
 
-class ConvTranspose(nn.Module):
+class ConvTranspose(_ConvLayer):
     """PyTorch ``ConvTranspose2d`` (VALID): ``nn.ConvTranspose(transpose_kernel=True)`` computed by sub-pixels.
 
     Same parameters (kernel [k, k, features, in], bias) and outputs as the flax layer, but with a
     stride s > 1 it runs as one ordinary convolution of the input, with ceil(k/s)^2 taps and
     s^2 x features outputs, followed by a depth-to-space shuffle. XLA lowers the flax form to a
     convolution over the s-fold dilated input (zeros included); with 4 output channels that one
-    kernel took 70 % of the TRVAE learner step on an H100.
+    kernel dominated the TRVAE learner step on an H100 (docs/benchmarks.md). With ``dtype`` set, the bias is still
+    added in float32.
     """
-
-    features: int
-    kernel: int
-    stride: int
-    kernel_init: Callable = nn.initializers.lecun_normal()
-    bias_init: Callable = nn.initializers.zeros
-    dtype: Any = None
-    """Compute dtype of the convolution (None: as the input and the float32 kernel); the bias is
-    added in float32."""
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
