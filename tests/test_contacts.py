@@ -161,6 +161,50 @@ def test_free_flight_equals_the_jax_backend_bit_for_bit():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_the_contact_free_branch_is_the_solve_of_no_active_row():
+    """A batch of two envs: env 0's drones start on the ground (active rows), env 1 is the
+    reset, whose drones hover and whose landmarks fall through the air for the first steps.
+    The batch solves both; env 1 stepped alone has no active row and takes the contact-free
+    branch. Its drones and landmarks are the same bit for bit, so skipping the solve changes
+    nothing."""
+    env = envs.make("flock", 3, "PID", obs="kin", landmarks=True, backend="jax_contacts")
+    s = jax.vmap(env.reset)(jax.random.split(KEY, 2))
+    low = s.drones.pos.at[0, :, 2].set(DRONE.collision_h / 2 - 1e-3)
+    s = s.replace(drones=s.drones.replace(pos=low))
+    alone = jax.tree.map(lambda x: x[1], s)
+    batch, single = jax.jit(env.step_batch), jax.jit(env.step)
+    for _ in range(3):
+        s = batch(s, jnp.zeros((2, 3, 3)))
+        alone = single(alone, jnp.zeros((3, 3)))
+        assert np.asarray(s.contact[0]).all() and not np.asarray(s.contact[1]).any()
+    assert float(alone.data.vel[:, 2].max()) < -0.1  # still falling, no ground contact yet
+    for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x[1], (s.drones, s.data))), jax.tree.leaves((alone.drones, alone.data))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_the_contact_free_test_is_taken_over_the_batch_and_an_outer_axis():
+    """Under ``step_batch`` inside a named seeds ``vmap`` the contact-free test is reduced over
+    both axes, so it stays a ``cond`` (a batched predicate would make it a select that runs the
+    solve for every env)."""
+    env = envs.make("flock", 2, "PID", obs="kin", backend="jax_contacts")
+    s = jax.vmap(jax.vmap(env.reset))(jax.random.split(KEY, 6).reshape(2, 3, 2))
+
+    def conds(fn):  # cond equations anywhere in the traced program (inside scans, branches)
+        def walk(jaxpr):
+            n = 0
+            for eqn in jaxpr.eqns:
+                n += eqn.primitive.name == "cond"
+                for p in eqn.params.values():
+                    for sub in p if isinstance(p, (tuple, list)) else (p,):
+                        n += walk(sub.jaxpr) if hasattr(sub, "jaxpr") else 0
+            return n
+        return walk(jax.make_jaxpr(fn)(s, jnp.zeros((2, 3, 2, 3))).jaxpr)
+
+    named = jax.vmap(lambda st, a: env.step_batch(st, a, "seeds"), axis_name="seeds")
+    unnamed = jax.vmap(env.step_batch)
+    assert conds(named) == 1 and conds(unnamed) == 0
+
+
 def test_landing_and_resting_landmarks_agree_with_mjx():
     """Motors off from the reset: drones fall 0.1 m and land, the landmarks drop onto the ground
     and settle; after 1 s the poses agree with backend='mjx', the drones rest at their half-height

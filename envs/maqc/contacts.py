@@ -492,6 +492,13 @@ def solve(lay: ContactLayout, rw: Rows, acc0: Array, iterations: int, ls_iterati
     return acc, _jac_t(rw, lay, forces(jar)) * world
 
 
+def any_active(dist: Array, axes: tuple[str, ...] = ()) -> Array:
+    """bool[]: some contact row is active (``rows``' ``dist < 0``) here or, over the ``vmap`` axes
+    ``axes``, in any env of the batch."""
+    hit = jnp.any(dist < 0).astype(jnp.int32)
+    return (jax.lax.pmax(hit, axes) if axes else hit) > 0
+
+
 def contact_flags(lay: ContactLayout, dist: Array) -> Array:
     """bool[A]: drone has at least one contact at distance <= 0 (``dynamics.contact_flags``'s rule)."""
     active = dist <= 0
@@ -502,13 +509,19 @@ def contact_flags(lay: ContactLayout, dist: Array) -> Array:
 
 # -- one physics step ------------------------------------------------------------------------------------
 def physics_step(lay: ContactLayout, c: CF2X, drones, lms: Landmarks, rpm: Array, mode: str,
-                 iterations: int, ls_iterations: int):
+                 iterations: int, ls_iterations: int, axes: tuple[str, ...] = ()):
     """One 1/240 s physics step with contacts: (drones, landmarks, contact [A]).
 
     The drones advance by the spec's integrator (``dynamics.pyb_step``) with the contact forces
     added, as ``dynamics.pyb_step_mjx`` adds MJX's; the landmarks by MuJoCo's semi-implicit
     Euler (velocity first, then the pose with the new velocity; the orientation by the drones'
     exponential map, ``dynamics._exp_map_rotate``).
+
+    With no contact row active the solve's answer is the unconstrained accelerations and zero
+    forces, bit for bit (its gradient is zero from the first iterate), so the rows and the solve
+    are a branch taken only when a row is active. ``axes`` names the enclosing ``vmap`` axes
+    (``step_batch``'s envs, the trainer's seeds): the test is taken over all of them, so that
+    the branch stays a branch under ``vmap`` instead of a select that runs both sides.
     """
     ft = drones.pos.dtype
     a, n_l = lay.num_agents, lay.num_landmarks
@@ -526,10 +539,18 @@ def physics_step(lay: ContactLayout, c: CF2X, drones, lms: Landmarks, rpm: Array
                             jnp.broadcast_to(gravity, (n_l, 6))])
     with jax.named_scope("collide"):
         dist, point, frame = collide(lay, c, x, mat)
-    with jax.named_scope("rows"):
-        rw = rows(lay, x, mat, qvel, dist, point, frame)
-    with jax.named_scope("solve"):
-        acc, qfrc = solve(lay, rw, acc0, iterations, ls_iterations)
+
+    def constrained():
+        with jax.named_scope("rows"):
+            rw = rows(lay, x, mat, qvel, dist, point, frame)
+        with jax.named_scope("solve"):
+            return solve(lay, rw, acc0, iterations, ls_iterations)
+
+    def free():  # what ``solve`` returns when no row is active
+        world = jnp.asarray(np.arange(lay.num_bodies) > 0, ft)[:, None]
+        return acc0 * world, jnp.zeros_like(acc0)
+
+    acc, qfrc = jax.lax.cond(any_active(dist, axes), constrained, free)
     drones = dynamics.pyb_step(drones, rpm, c, mode, contact_force=qfrc[1 : 1 + a, :3],
                                contact_torque_b=qfrc[1 : 1 + a, 3:])
     acc_l = acc[1 + a :]

@@ -8,6 +8,7 @@ construction and closed over, so nothing branches on a mode at run time.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -21,6 +22,9 @@ from envs.maqc import camera, contact_solver, contacts, control, dynamics, scene
 from envs.maqc import rotation as rot
 from envs.maqc.constants import CF2X, DRONE, PID, PIDGains
 from envs.maqc.options import MAQCConfig, validate
+
+_ENV_AXIS = "maqc_envs"
+"""The name of ``step_batch``'s ``vmap`` over envs (collectives over the batch use it)."""
 
 
 class _DronesOnly(NamedTuple):
@@ -210,8 +214,13 @@ class MAQCEnv:
         the landmarks' resting rows in the same Newton solve when another env is awake: they then
         differ at the solver's tolerance. Picking per env under ``vmap`` would run both scenes for
         every env (docs/benchmarks.md, "Sleeping landmarks", measures why that does not pay)."""
+        outer = () if axis_name is None else ((axis_name,) if isinstance(axis_name, str) else tuple(axis_name))
+        axes = (_ENV_AXIS,) + outer  # the contact-free branch of backend='jax_contacts' is decided over these
+
         def batch(physics):
-            return lambda: jax.vmap(lambda st, a: self._step(st, a, render=render, physics=physics))(states, actions)
+            def one(st, a):
+                return self._step(st, a, render=render, physics=physics, axes=axes)
+            return lambda: jax.vmap(one, axis_name=_ENV_AXIS)(states, actions)
 
         if self._sleep is None:
             return batch("full")()
@@ -275,12 +284,13 @@ class MAQCEnv:
 
         return pid
 
-    def physics_step(self, drones, data, rpm: Array):
-        """One 1/240 s physics step with the RPMs held: returns (drones, data, contact [A])."""
+    def physics_step(self, drones, data, rpm: Array, axes: tuple[str, ...] = ()):
+        """One 1/240 s physics step with the RPMs held: returns (drones, data, contact [A]).
+        ``axes``: the enclosing ``vmap`` axes (``contacts.physics_step``)."""
         return self._physics_step_in(drones, data, rpm, self.mjx_model if self._uses_mjx else None,
-                                     self.block_plan, self._geom_drone if self._uses_mjx else None)
+                                     self.block_plan, self._geom_drone if self._uses_mjx else None, axes)
 
-    def _physics_step_in(self, drones, data, rpm: Array, model, plan, geom_drone):
+    def _physics_step_in(self, drones, data, rpm: Array, model, plan, geom_drone, axes: tuple[str, ...] = ()):
         """``physics_step`` in the MJX scene ``model`` (with ``plan`` and ``geom_drone`` of it)."""
         cfg, c = self.cfg, self.c
         no_contact = jnp.zeros((self.num_agents,), bool)
@@ -292,7 +302,7 @@ class MAQCEnv:
             return drones, data, no_contact
         if self._contacts is not None:
             return contacts.physics_step(self._contacts, c, drones, data, rpm, cfg.physics,
-                                         cfg.solver_iterations, cfg.ls_iterations)
+                                         cfg.solver_iterations, cfg.ls_iterations, axes)
         if data is None:
             return dynamics.pyb_step(drones, rpm, c, cfg.physics), None, no_contact
         data, drones = dynamics.pyb_step_mjx(model, data, drones, rpm, c, cfg.physics, plan)
@@ -323,10 +333,12 @@ class MAQCEnv:
                             qacc_warmstart=data.qacc_warmstart.at[: 6 * a].set(small.qacc_warmstart), time=small.time)
         return drones, data, contact
 
-    def _step(self, state: EnvState, action: Array, render: bool, physics: str) -> tuple[EnvState, Array]:
+    def _step(self, state: EnvState, action: Array, render: bool, physics: str,
+              axes: tuple[str, ...] = ()) -> tuple[EnvState, Array]:
         """One env step; with ``render=False`` the frame is held (``step_batch`` renders).
         ``physics``: 'full' (the scene as built), 'frozen' (the landmarks asleep) or 'auto' (by
-        ``_asleep``; 'full' without sleeping landmarks).
+        ``_asleep``; 'full' without sleeping landmarks). ``axes``: the enclosing ``vmap`` axes
+        (``step_batch``'s).
 
         Returns the new state and the key of this step's observation noise.
         """
@@ -334,7 +346,7 @@ class MAQCEnv:
         with jax.named_scope("action_layer"):  # scopes name the kernels in a profile
             ctrl, rpm = self.action_to_rpm(state, action)
 
-        full = lambda: self._substeps(state.drones, state.data, rpm, self.physics_step)  # noqa: E731
+        full = lambda: self._substeps(state.drones, state.data, rpm, functools.partial(self.physics_step, axes=axes))  # noqa: E731
         if self._sleep is None or physics == "full":
             drones, data, contact = full()
         elif physics == "frozen":
