@@ -28,12 +28,14 @@ _ENV_AXIS = "maqc_envs"
 
 
 class _DronesOnly(NamedTuple):
-    """The drones-only MJX scene that steps an env whose landmarks sleep."""
+    """The drones-only scene that steps an env whose landmarks sleep: MJX's (model, data, plan,
+    geom_drone) or, with backend='jax_contacts', the contact layout without the landmarks."""
 
-    model: Any
-    data: Any  # mjx.Data template
-    plan: Any  # contact_solver.BlockPlan or None
-    geom_drone: Any
+    model: Any = None
+    data: Any = None  # mjx.Data template
+    plan: Any = None  # contact_solver.BlockPlan or None
+    geom_drone: Any = None
+    layout: Any = None  # contacts.ContactLayout
 
 
 class MAQCEnv:
@@ -75,7 +77,10 @@ class MAQCEnv:
             self._geom_drone = jnp.asarray(self.scene_info.geom_drone)
             self.block_plan = self._plan(self.mj_model)
         self._sleep = None  # the drones-only scene of sleeping landmarks (sleep.py)
-        if cfg.sleeping_landmarks:
+        if cfg.sleeping_landmarks and self._contacts is not None:
+            self._sleep = _DronesOnly(layout=contacts.layout(self.num_agents, drone, landmarks=False,
+                                                             drone_collision=cfg.drone_collision))
+        elif cfg.sleeping_landmarks:
             mj_small, info_small = scene.build_model(
                 self.num_agents, drone, landmarks=False, drone_collision=cfg.drone_collision, jacobian=jac,
                 solver_iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations)
@@ -231,8 +236,15 @@ class MAQCEnv:
 
         def full_held():
             s, subs = batch("full")()
-            i, j = 7 * self.num_agents, 6 * self.num_agents
             keep = asleep[:, None]
+            if self._contacts is not None:  # data: contacts.Landmarks [E, L, ...]
+                lm, old = s.data, states.data
+                held = lm.replace(pos=jnp.where(keep[..., None], old.pos, lm.pos),
+                                  quat=jnp.where(keep[..., None], old.quat, lm.quat),
+                                  vel=jnp.where(keep[..., None], 0.0, lm.vel),
+                                  ang_vel_b=jnp.where(keep[..., None], 0.0, lm.ang_vel_b))
+                return s.replace(data=held), subs
+            i, j = 7 * self.num_agents, 6 * self.num_agents
             qpos = s.data.qpos.at[:, i:].set(jnp.where(keep, states.data.qpos[:, i:], s.data.qpos[:, i:]))
             qvel = s.data.qvel.at[:, j:].set(jnp.where(keep, 0.0, s.data.qvel[:, j:]))
             return s.replace(data=s.data.replace(qpos=qpos, qvel=qvel)), subs
@@ -242,9 +254,9 @@ class MAQCEnv:
     def _asleep(self, state: EnvState) -> Array:
         """bool[]: this env's landmarks sleep through the coming step (sleep.py's rule)."""
         lm_pos, lm_quat = self.landmark_poses_of(state.data)
-        info = self.scene_info
+        n_l = self.num_landmarks
         return sleep.asleep(state.sleep, state.drones.pos, state.drones.vel, lm_pos, lm_quat,
-                            jnp.asarray(info.landmark_com_offset), jnp.asarray(scene.LANDMARK_BOUND_RADIUS[: info.num_landmarks], self.dtype),
+                            jnp.asarray(scene.LANDMARK_COM_OFFSET[:n_l]), jnp.asarray(scene.LANDMARK_BOUND_RADIUS[:n_l], self.dtype),
                             sleep.drone_bound_radius(self.c), self.c.aggr_phy_steps * self.c.dt)
 
     def _fresh_frame(self, step: Array) -> Array:
@@ -320,10 +332,20 @@ class MAQCEnv:
         init = (drones, data, jnp.zeros((self.num_agents,), bool))
         return jax.lax.scan(sub, init, None, length=self.c.aggr_phy_steps)[0]
 
-    def _frozen_substeps(self, drones, data, rpm: Array):
+    def _frozen_substeps(self, drones, data, rpm: Array, axes: tuple[str, ...] = ()):
         """``_substeps`` with the landmarks asleep: the drones step in the drones-only scene (their
         dofs come first in both), the landmarks hold their poses at zero velocity."""
         a, sm = self.num_agents, self._sleep
+        if self._contacts is not None:
+            cfg, none = self.cfg, contacts.initial_landmarks(0, self.dtype)
+
+            def step(d, lms, r):
+                d, _, hit = contacts.physics_step(sm.layout, self.c, d, none, r, cfg.physics,
+                                                  cfg.solver_iterations, cfg.ls_iterations, axes)
+                return d, lms, hit
+
+            drones, data, contact = self._substeps(drones, data, rpm, step)
+            return drones, data.replace(vel=jnp.zeros_like(data.vel), ang_vel_b=jnp.zeros_like(data.ang_vel_b)), contact
         small = sm.data.replace(qpos=data.qpos[: 7 * a], qvel=data.qvel[: 6 * a],
                                 qacc_warmstart=data.qacc_warmstart[: 6 * a], time=data.time)
         drones, small, contact = self._substeps(
@@ -350,10 +372,10 @@ class MAQCEnv:
         if self._sleep is None or physics == "full":
             drones, data, contact = full()
         elif physics == "frozen":
-            drones, data, contact = self._frozen_substeps(state.drones, state.data, rpm)
+            drones, data, contact = self._frozen_substeps(state.drones, state.data, rpm, axes)
         else:
             drones, data, contact = jax.lax.cond(
-                self._asleep(state), lambda: self._frozen_substeps(state.drones, state.data, rpm), full)
+                self._asleep(state), lambda: self._frozen_substeps(state.drones, state.data, rpm, axes), full)
 
         # A non-finite state is rolled back and ends the episode; it never propagates.
         leaves = jax.tree.leaves((drones, ctrl))
@@ -364,8 +386,11 @@ class MAQCEnv:
         data = keep(data, state.data) if data is not None else None
         rest = None
         if self._sleep is not None:
-            n_l = self.scene_info.num_landmarks
-            rest = keep(sleep.rest_count(state.sleep, data.qvel[6 * self.num_agents :].reshape(n_l, 6)), state.sleep)
+            if self._contacts is not None:  # the centres of mass' velocities, body-frame spin
+                lm_qvel = jnp.concatenate([data.vel, data.ang_vel_b], -1)
+            else:  # the free joints' velocities
+                lm_qvel = data.qvel[6 * self.num_agents :].reshape(self.num_landmarks, 6)
+            rest = keep(sleep.rest_count(state.sleep, lm_qvel), state.sleep)
 
         frame, key = state.frame, state.key
         if self.vision:

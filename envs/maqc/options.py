@@ -145,9 +145,10 @@ def validate(cfg: MAQCConfig) -> None:
         raise ValueError(f"sleeping_landmarks must be true or false, got {cfg.sleeping_landmarks!r}")
     if cfg.sleeping_landmarks:
         has_landmarks = cfg.landmarks if cfg.landmarks is not None else cfg.obs != "kin"
-        if not has_landmarks or cfg.backend != "mjx" or cfg.physics == "DYN":
-            raise ValueError("sleeping_landmarks needs landmarks in MJX's solve: landmarks loaded (obs='rgbd' or "
-                             "landmarks=True), backend='mjx' and a PYB physics mode (DYN never moves them)")
+        if not has_landmarks or cfg.backend == "jax" or cfg.physics == "DYN":
+            raise ValueError("sleeping_landmarks needs landmarks in the contact solve: landmarks loaded (obs='rgbd' or "
+                             "landmarks=True), backend='mjx' or 'jax_contacts' and a PYB physics mode (DYN never "
+                             "moves them)")
     if isinstance(cfg.num_agents, bool) or not isinstance(cfg.num_agents, (int, np.integer)):
         raise ValueError(f"num_agents must be an integer >= 1, got {cfg.num_agents!r}")
     if cfg.num_agents < 1:
