@@ -7,7 +7,7 @@
 # over seeds; then both loops with XLA's while loops in CUDA graphs), 5, 10 and 40 seeds in
 # one program against one, the learner's bf16 A/B and its seed-batching, the two baselines'
 # end-to-end throughput, the physics of backend="jax_contacts" against MJX's, and a paper-preset
-# TRVAE iteration with each of the two).
+# TRVAE iteration with each of the two, the closed form also with sleeping landmarks).
 # Each bench has its own timeout, cut to what is left before DEADLINE_S (seconds of this script,
 # default 580), so that one that hangs cannot eat the call and the last ones are skipped cleanly.
 set -u
@@ -72,9 +72,12 @@ g_contacts() {
 }
 g_backends() {
   # what decides the default backend for the runs: whole paper-preset TRVAE iterations (rollout
-  # with rendering, learner) with MJX's contacts and with the closed-form ones, one card, one call
-  for b in mjx jax_contacts; do
-    run 100 python3 bench/train_throughput.py --variant trvae --set env.backend=$b | tail -1
+  # with rendering, learner) with MJX's contacts and with the closed-form ones (whose solve is
+  # skipped on batch steps with no active row; with sleeping landmarks those are most steps),
+  # one card, one call
+  for b in "env.backend=mjx" "env.backend=jax_contacts" "env.backend=jax_contacts --set env.sleeping_landmarks=true"; do
+    # shellcheck disable=SC2086  # $b holds one or two --set pairs
+    run 100 python3 bench/train_throughput.py --variant trvae --set $b | tail -1
   done
 }
 for g in $groups; do echo "== $g"; "g_$g"; done
