@@ -16,6 +16,7 @@ collision routines wrapped in scopes by this tool: ``kinematics``, ``crb``, ``fa
     python bench/profile_top.py camera --envs 8192
     python bench/profile_top.py rollout --envs 20 --steps 50
     python bench/profile_top.py env --envs 16 --steps 2 --host     # CPU: the thunks' host events
+    python bench/profile_top.py env --envs 20 --steps 2 --settle 48 --actions hold --set sleeping_landmarks=true
 """
 
 from __future__ import annotations
@@ -111,8 +112,11 @@ def scope_of(op_name, depth):
     return "/".join(path[-depth:]) if path else "(outside the named scopes)"
 
 
-def workload(what, e, n, steps, pairs, opts=None, hub_solve=None):
-    """(jitted fn, args) of one call of the workload; ``opts``: env options (env, rollout)."""
+def workload(what, e, n, steps, pairs, opts=None, hub_solve=None, settle=0, actions="random"):
+    """(jitted fn, args) of one call of the workload; ``opts``: env options (env, rollout);
+    ``settle``: env steps of held positions (PID action 0) from the reset before the profiled
+    call (the landmarks land and, with ``sleeping_landmarks``, fall asleep); ``actions`` of the
+    env workload: 'random' (uniform in [-1, 1]) or 'hold' (0: every drone holds its position)."""
     if what == "camera":
         lm_pos = jnp.asarray(LANDMARK_INIT_POS, jnp.float32)
         lm_quat = jnp.tile(jnp.asarray([0.0, 0.0, 0.0, 1.0]), (4, 1))
@@ -125,10 +129,15 @@ def workload(what, e, n, steps, pairs, opts=None, hub_solve=None):
     if hub_solve and env.block_plan:
         env.block_plan = dataclasses.replace(env.block_plan, hub_solve=hub_solve)
     s0 = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), e))
+    if settle:
+        hold = jnp.zeros((e, n, env.action_size))
+        s0 = jax.jit(lambda s: jax.lax.fori_loop(0, settle, lambda _, s: env.step_batch(s, hold), s))(s0)
     if what == "env":
+        scale = {"random": 1.0, "hold": 0.0}[actions]
+
         def run(s):
             def body(s, k):
-                return env.step_batch(s, jax.random.uniform(k, (e, n, 3), minval=-1.0, maxval=1.0)), None
+                return env.step_batch(s, scale * jax.random.uniform(k, (e, n, 3), minval=-1.0, maxval=1.0)), None
             return jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), steps))[0].drones.pos
         return jax.jit(run), (s0,)
     cfg = config.make_config("paper", agents=n)
@@ -192,12 +201,16 @@ def main(argv=None):
     ap.add_argument("--no-scopes", action="store_true", help="leave MJX's stages unwrapped")
     ap.add_argument("--host", action="store_true", help="CPU backend: sum the thunks' host events")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="env option, e.g. contact_solve=blocks")
+    ap.add_argument("--settle", type=int, default=0, help="env steps holding position before the profiled call")
+    ap.add_argument("--actions", default="random", choices=["random", "hold"], help="the env workload's actions")
     ap.add_argument("--hub-solve", default=None, choices=contact_solver.HUB_SOLVES, help="with --set contact_solve=blocks: library or blocked")
     args = ap.parse_args(argv)
     if not args.no_scopes:
         instrument_mjx()
-    opts = {k: int(v) if v.isdigit() else v for k, _, v in (item.partition("=") for item in args.set)}
-    fn, fargs = workload(args.what, args.envs, args.agents, args.steps, args.pairs, opts, args.hub_solve)
+    opts = {k: int(v) if v.isdigit() else {"true": True, "false": False}.get(v, v)
+            for k, _, v in (item.partition("=") for item in args.set)}
+    fn, fargs = workload(args.what, args.envs, args.agents, args.steps, args.pairs, opts, args.hub_solve,
+                         args.settle, args.actions)
     t0 = time.perf_counter()
     compiled = fn.lower(*fargs).compile()
     names = op_names(compiled.as_text())
