@@ -1,13 +1,14 @@
 """Sleeping landmarks under a trained policy: how often they sleep, and what it buys.
 
-    python bench/sleeping_landmarks.py RUN_DIR [--envs 20] [--episodes 2]
+    python bench/sleeping_landmarks.py RUN_DIR [--envs 20] [--episodes 2] [--backend jax_contacts]
 
 Plays the policy exported in RUN_DIR (a TrueState run: KIN observations) with stochastic
 actions in E envs of its task and action layer, with the landmarks loaded (the vision scene's
 physics, no camera) and ``AutoReset``, through ``step_batch`` as the trainer steps envs. Prints
 the share of env steps whose landmarks sleep, of batch steps where all envs' landmarks sleep
 (the drones-only branch) and where none do, then env steps/s with ``sleeping_landmarks`` off and
-on (median of 3 calls of one compiled scan) and the compile times.
+on (median of 3 calls of one compiled scan) and the compile times. The env takes the run's
+``reset_controller`` and ``--backend`` (default: the run's).
 """
 
 from __future__ import annotations
@@ -33,15 +34,18 @@ def main(argv=None):
     ap.add_argument("run_dir")
     ap.add_argument("--envs", type=int, default=20)
     ap.add_argument("--episodes", type=int, default=2)
+    ap.add_argument("--backend", default=None, help="mjx or jax_contacts (default: the run's)")
     args = ap.parse_args(argv)
     cfg = config_lib.from_dict(json.load(open(os.path.join(args.run_dir, "config.json")))["config"])
     act = load_policy(args.run_dir)
     e = args.envs
     dev = jax.devices()[0]
-    print(f"# {dev.platform} {dev.device_kind}; {cfg.task_name} {cfg.action} N={cfg.agents}, policy {args.run_dir}, E={e}")
+    backend = args.backend or cfg.env.backend
+    print(f"# {dev.platform} {dev.device_kind}; {cfg.task_name} {cfg.action} N={cfg.agents}, policy {args.run_dir}, "
+          f"E={e}, backend={backend}, reset_controller={cfg.env.reset_controller}")
     for sleeping in (False, True):
-        env = envs.make(cfg.task_name, cfg.agents, cfg.action, obs="kin", landmarks=True,
-                        sleeping_landmarks=sleeping, auto_reset=True)
+        env = envs.make(cfg.task_name, cfg.agents, cfg.action, obs="kin", landmarks=True, backend=backend,
+                        reset_controller=cfg.env.reset_controller, sleeping_landmarks=sleeping, auto_reset=True)
         steps = args.episodes * env.episode_steps
 
         def body(s, k):
