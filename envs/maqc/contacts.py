@@ -546,9 +546,8 @@ def physics_step(lay: ContactLayout, c: CF2X, drones, lms: Landmarks, rpm: Array
         with jax.named_scope("solve"):
             return solve(lay, rw, acc0, iterations, ls_iterations)
 
-    def free():  # what ``solve`` returns when no row is active
-        world = jnp.asarray(np.arange(lay.num_bodies) > 0, ft)[:, None]
-        return acc0 * world, jnp.zeros_like(acc0)
+    def free():  # what ``solve`` returns when no row is active (acc0's world row is already zero)
+        return acc0, jnp.zeros_like(acc0)
 
     acc, qfrc = jax.lax.cond(any_active(dist, axes), constrained, free)
     drones = dynamics.pyb_step(drones, rpm, c, mode, contact_force=qfrc[1 : 1 + a, :3],

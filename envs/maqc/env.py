@@ -27,6 +27,11 @@ _ENV_AXIS = "maqc_envs"
 """The name of ``step_batch``'s ``vmap`` over envs (collectives over the batch use it)."""
 
 
+def _at_rest(lms: contacts.Landmarks) -> contacts.Landmarks:
+    """The closed form's landmarks held where they are, at zero velocity (asleep)."""
+    return lms.replace(vel=jnp.zeros_like(lms.vel), ang_vel_b=jnp.zeros_like(lms.ang_vel_b))
+
+
 class _DronesOnly(NamedTuple):
     """The drones-only scene that steps an env whose landmarks sleep: MJX's (model, data, plan,
     geom_drone) or, with backend='jax_contacts', the contact layout without the landmarks."""
@@ -238,11 +243,8 @@ class MAQCEnv:
             s, subs = batch("full")()
             keep = asleep[:, None]
             if self._contacts is not None:  # data: contacts.Landmarks [E, L, ...]
-                lm, old = s.data, states.data
-                held = lm.replace(pos=jnp.where(keep[..., None], old.pos, lm.pos),
-                                  quat=jnp.where(keep[..., None], old.quat, lm.quat),
-                                  vel=jnp.where(keep[..., None], 0.0, lm.vel),
-                                  ang_vel_b=jnp.where(keep[..., None], 0.0, lm.ang_vel_b))
+                frozen = _at_rest(states.data)
+                held = jax.tree.map(lambda new, old: jnp.where(keep[..., None], old, new), s.data, frozen)
                 return s.replace(data=held), subs
             i, j = 7 * self.num_agents, 6 * self.num_agents
             qpos = s.data.qpos.at[:, i:].set(jnp.where(keep, states.data.qpos[:, i:], s.data.qpos[:, i:]))
@@ -345,7 +347,7 @@ class MAQCEnv:
                 return d, lms, hit
 
             drones, data, contact = self._substeps(drones, data, rpm, step)
-            return drones, data.replace(vel=jnp.zeros_like(data.vel), ang_vel_b=jnp.zeros_like(data.ang_vel_b)), contact
+            return drones, _at_rest(data), contact
         small = sm.data.replace(qpos=data.qpos[: 7 * a], qvel=data.qvel[: 6 * a],
                                 qacc_warmstart=data.qacc_warmstart[: 6 * a], time=data.time)
         drones, small, contact = self._substeps(
