@@ -334,19 +334,22 @@ class MAQCEnv:
         init = (drones, data, jnp.zeros((self.num_agents,), bool))
         return jax.lax.scan(sub, init, None, length=self.c.aggr_phy_steps)[0]
 
-    def _frozen_substeps(self, drones, data, rpm: Array, axes: tuple[str, ...] = ()):
+    def _drone_substeps(self, lay: contacts.ContactLayout, drones, rpm: Array, contact_before: Array,
+                        axes: tuple[str, ...]):
+        """``_substeps`` of backend='jax_contacts' in a scene without landmarks (``lay``): the
+        free flight of a swarm in the air is tested once per env step (``contacts.drone_steps``)."""
+        cfg = self.cfg
+        with jax.named_scope("physics"):
+            return contacts.drone_steps(lay, self.c, drones, rpm, cfg.physics, cfg.solver_iterations,
+                                        cfg.ls_iterations, self.c.aggr_phy_steps, contact_before, axes)
+
+    def _frozen_substeps(self, drones, data, rpm: Array, contact_before: Array, axes: tuple[str, ...] = ()):
         """``_substeps`` with the landmarks asleep: the drones step in the drones-only scene (their
-        dofs come first in both), the landmarks hold their poses at zero velocity."""
+        dofs come first in both), the landmarks hold their poses at zero velocity.
+        ``contact_before``: the drones' contact flags of the last env step."""
         a, sm = self.num_agents, self._sleep
         if self._contacts is not None:
-            cfg, none = self.cfg, contacts.initial_landmarks(0, self.dtype)
-
-            def step(d, lms, r):
-                d, _, hit = contacts.physics_step(sm.layout, self.c, d, none, r, cfg.physics,
-                                                  cfg.solver_iterations, cfg.ls_iterations, axes)
-                return d, lms, hit
-
-            drones, data, contact = self._substeps(drones, data, rpm, step)
+            drones, contact = self._drone_substeps(sm.layout, drones, rpm, contact_before, axes)
             return drones, _at_rest(data), contact
         small = sm.data.replace(qpos=data.qpos[: 7 * a], qvel=data.qvel[: 6 * a],
                                 qacc_warmstart=data.qacc_warmstart[: 6 * a], time=data.time)
@@ -370,14 +373,19 @@ class MAQCEnv:
         with jax.named_scope("action_layer"):  # scopes name the kernels in a profile
             ctrl, rpm = self.action_to_rpm(state, action)
 
-        full = lambda: self._substeps(state.drones, state.data, rpm, functools.partial(self.physics_step, axes=axes))  # noqa: E731
+        def full():
+            if self._contacts is not None and self._contacts.num_landmarks == 0:
+                drones, contact = self._drone_substeps(self._contacts, state.drones, rpm, state.contact, axes)
+                return drones, state.data, contact  # data: the scene's (empty) landmarks
+            return self._substeps(state.drones, state.data, rpm, functools.partial(self.physics_step, axes=axes))
+
+        frozen = lambda: self._frozen_substeps(state.drones, state.data, rpm, state.contact, axes)  # noqa: E731
         if self._sleep is None or physics == "full":
             drones, data, contact = full()
         elif physics == "frozen":
-            drones, data, contact = self._frozen_substeps(state.drones, state.data, rpm, axes)
+            drones, data, contact = frozen()
         else:
-            drones, data, contact = jax.lax.cond(
-                self._asleep(state), lambda: self._frozen_substeps(state.drones, state.data, rpm, axes), full)
+            drones, data, contact = jax.lax.cond(self._asleep(state), frozen, full)
 
         # A non-finite state is rolled back and ends the episode; it never propagates.
         leaves = jax.tree.leaves((drones, ctrl))
