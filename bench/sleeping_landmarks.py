@@ -6,7 +6,9 @@ Plays the policy exported in RUN_DIR (a TrueState run: KIN observations) with st
 actions in E envs of its task and action layer, with the landmarks loaded (the vision scene's
 physics, no camera) and ``AutoReset``, through ``step_batch`` as the trainer steps envs. Prints
 the share of env steps whose landmarks sleep, of batch steps where all envs' landmarks sleep
-(the drones-only branch) and where none do, then env steps/s with ``sleeping_landmarks`` off and
+(the drones-only branch) and where none do, of batch steps that fly free (the drones-only branch
+with no drone touching anything in the step or the last one: ``contacts.drone_steps`` takes its
+free flight), then env steps/s with ``sleeping_landmarks`` off and
 on (median of 3 calls of one compiled scan) and the compile times. The env takes the run's
 ``reset_controller`` and ``--backend`` (default: the run's).
 """
@@ -50,12 +52,13 @@ def main(argv=None):
 
         def body(s, k):
             asleep = jax.vmap(env.env._asleep)(s) if sleeping else np.zeros((e,), bool)
-            return env.step_batch(s, act(s.obs, key=k)), asleep
+            s = env.step_batch(s, act(s.obs, key=k))
+            return s, (asleep, s.contact.any())
 
         def roll(key):
             s = jax.vmap(env.reset)(jax.random.split(key, e))
-            s, asleep = jax.lax.scan(body, s, jax.random.split(key, steps))
-            return s.drones.pos, asleep
+            s, out = jax.lax.scan(body, s, jax.random.split(key, steps))
+            return s.drones.pos, out
 
         t0 = time.perf_counter()
         f = jax.jit(roll).lower(jax.random.PRNGKey(0)).compile()
@@ -63,13 +66,16 @@ def main(argv=None):
         times = []
         for r in range(3):
             t0 = time.perf_counter()
-            _, asleep = jax.block_until_ready(f(jax.random.PRNGKey(r)))
+            _, (asleep, touched) = jax.block_until_ready(f(jax.random.PRNGKey(r)))
             times.append(time.perf_counter() - t0)
         line = f"sleeping_landmarks={sleeping}: {e * steps / np.median(times):,.0f} env steps/s, compile {compile_s:.1f} s"
         if sleeping:
             a = np.asarray(asleep)
             line += (f"; env steps asleep {a.mean():.3f}, batch steps all asleep {a.all(1).mean():.3f}, "
                      f"none asleep {(~a).all(1).mean():.3f}")
+            t = np.asarray(touched)  # some drone of the batch touched something in the step
+            free = a.all(1) & ~t & ~np.concatenate([[False], t[:-1]])
+            line += f"; batch steps flown free (all asleep, no drone touching in this step or the last) {free.mean():.3f}"
         print(line, flush=True)
 
 
