@@ -116,7 +116,9 @@ def workload(what, e, n, steps, pairs, opts=None, hub_solve=None, settle=0, acti
     """(jitted fn, args) of one call of the workload; ``opts``: env options (env, rollout);
     ``settle``: env steps of held positions (PID action 0) from the reset before the profiled
     call (the landmarks land and, with ``sleeping_landmarks``, fall asleep); ``actions`` of the
-    env workload: 'random' (uniform in [-1, 1]) or 'hold' (0: every drone holds its position)."""
+    env workload: 'random' (uniform in [-1, 1]), 'hold' (0: every drone holds its position) or
+    'down' (every drone aims 0.1 m below itself, in the settling steps too: the swarm lands and
+    presses on the ground)."""
     if what == "camera":
         lm_pos = jnp.asarray(LANDMARK_INIT_POS, jnp.float32)
         lm_quat = jnp.tile(jnp.asarray([0.0, 0.0, 0.0, 1.0]), (4, 1))
@@ -131,13 +133,16 @@ def workload(what, e, n, steps, pairs, opts=None, hub_solve=None, settle=0, acti
     s0 = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), e))
     if settle:
         hold = jnp.zeros((e, n, env.action_size))
+        if actions == "down":
+            hold = hold.at[..., 2].set(-1.0)
         s0 = jax.jit(lambda s: jax.lax.fori_loop(0, settle, lambda _, s: env.step_batch(s, hold), s))(s0)
     if what == "env":
-        scale = {"random": 1.0, "hold": 0.0}[actions]
+        scale = {"random": 1.0, "hold": 0.0, "down": 0.0}[actions]
+        base = jnp.zeros((e, n, 3)).at[..., 2].set(-1.0 if actions == "down" else 0.0)
 
         def run(s):
             def body(s, k):
-                return env.step_batch(s, scale * jax.random.uniform(k, (e, n, 3), minval=-1.0, maxval=1.0)), None
+                return env.step_batch(s, base + scale * jax.random.uniform(k, (e, n, 3), minval=-1.0, maxval=1.0)), None
             return jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), steps))[0].drones.pos
         return jax.jit(run), (s0,)
     cfg = config.make_config("paper", agents=n)
@@ -202,7 +207,8 @@ def main(argv=None):
     ap.add_argument("--host", action="store_true", help="CPU backend: sum the thunks' host events")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="env option, e.g. contact_solve=blocks")
     ap.add_argument("--settle", type=int, default=0, help="env steps holding position before the profiled call")
-    ap.add_argument("--actions", default="random", choices=["random", "hold"], help="the env workload's actions")
+    ap.add_argument("--actions", default="random", choices=["random", "hold", "down"],
+                    help="the env workload's actions")
     ap.add_argument("--hub-solve", default=None, choices=contact_solver.HUB_SOLVES, help="with --set contact_solve=blocks: library or blocked")
     args = ap.parse_args(argv)
     if not args.no_scopes:

@@ -202,16 +202,15 @@ def test_the_contact_free_test_is_taken_over_the_batch_and_an_outer_axis():
 
     named = jax.vmap(lambda st, a: env.step_batch(st, a, "seeds"), axis_name="seeds")
     unnamed = jax.vmap(env.step_batch)
-    # drone_steps' two tests (the last env step's contact, the free flight's rows) and physics_step's,
-    # in both branches that run the steps one by one
-    assert conds(named) == 4 and conds(unnamed) == 0
+    # drone_steps' test of the free flight's rows, and physics_step's in the steps redone one by one
+    assert conds(named) == 2 and conds(unnamed) == 0
 
 
 def _drone_step_cases(env):
     """Four envs of ``env`` (3 drones, no landmarks) for one env step: 0 the swarm in the air
     (no row active), 1 drone 0 falling onto the ground (its rows turn active on the second of
     the 5 physics steps), 2 drones 0 and 1 closing on each other (their spheres touch from the
-    third), 3 the swarm resting on the ground (in contact at the end of the last env step)."""
+    third), 3 the swarm resting on the ground."""
     s = jax.vmap(env.reset)(jax.random.split(KEY, 4))
     pos, vel = np.array(s.drones.pos), np.zeros((4, 3, 3), np.float32)
     pos[:, :, 2] += 0.3
@@ -219,10 +218,7 @@ def _drone_step_cases(env):
     pos[2, 1] = pos[2, 0] + np.array([0.126, 0.0, 0.0])
     vel[2, 0, 0], vel[2, 1, 0] = 0.5, -0.5
     pos[3, :, 2] = DRONE.collision_h / 2 - 1e-4
-    contact = np.zeros((4, 3), bool)
-    contact[3] = True
-    drones = s.drones.replace(pos=jnp.asarray(pos), vel=jnp.asarray(vel))
-    return drones, s.data, jnp.asarray(contact)
+    return s.drones.replace(pos=jnp.asarray(pos), vel=jnp.asarray(vel)), s.data
 
 
 def test_drone_steps_are_the_step_by_step_solve():
@@ -230,7 +226,7 @@ def test_drone_steps_are_the_step_by_step_solve():
     the solve) gives what ``aggr_phy_steps`` calls of ``physics_step`` give, exactly: alone on
     each case, and in batches that are all in the air or mix the cases (named vmap axis)."""
     env = envs.make("flock", 3, "RPM", obs="kin", backend="jax_contacts")
-    drones, data, contact = _drone_step_cases(env)
+    drones, data = _drone_step_cases(env)
     rpm = jnp.broadcast_to(jnp.asarray([1.02, 0.98, 1.01])[:, None] * DRONE.hover_rpm, (3, 4))
     lay, c, n = env._contacts, env.c, env.c.aggr_phy_steps
 
@@ -238,22 +234,21 @@ def test_drone_steps_are_the_step_by_step_solve():
         d, _, hit = env._substeps(d, x, rpm, lambda d, x, r: env.physics_step(d, x, r, axes))
         return d, hit
 
-    def once(d, hit, axes):
-        return contacts.drone_steps(lay, c, d, rpm, "PYB", env.cfg.solver_iterations, env.cfg.ls_iterations,
-                                    n, hit, axes)
+    def once(d, axes):
+        return contacts.drone_steps(lay, c, d, rpm, "PYB", env.cfg.solver_iterations, env.cfg.ls_iterations, n, axes)
 
     want = [jax.jit(lambda d, x: step_by_step(d, x, ()))(*jax.tree.map(lambda y: y[e], (drones, data)))
             for e in range(4)]
-    got = [jax.jit(lambda d, h: once(d, h, ()))(*jax.tree.map(lambda y: y[e], (drones, contact))) for e in range(4)]
+    got = [jax.jit(lambda d: once(d, ()))(jax.tree.map(lambda y: y[e], drones)) for e in range(4)]
     assert [bool(np.asarray(w[1]).any()) for w in want] == [False, True, True, True]
     for w, g in zip(want, got):
         for a, b in zip(jax.tree.leaves(w), jax.tree.leaves(g)):
             np.testing.assert_array_equal(np.asarray(b), np.asarray(a))
     for envs_ in ([0, 0], [0, 1, 2, 3], [0, 2]):
         i = np.asarray(envs_)
-        d, x, h = jax.tree.map(lambda y: y[i], (drones, data, contact))
+        d, x = jax.tree.map(lambda y: y[i], (drones, data))
         w = jax.jit(jax.vmap(lambda d, x: step_by_step(d, x, ("b",)), axis_name="b"))(d, x)
-        g = jax.jit(jax.vmap(lambda d, h: once(d, h, ("b",)), axis_name="b"))(d, h)
+        g = jax.jit(jax.vmap(lambda d: once(d, ("b",)), axis_name="b"))(d)
         for a, b in zip(jax.tree.leaves(w), jax.tree.leaves(g)):
             np.testing.assert_array_equal(np.asarray(b), np.asarray(a))
 

@@ -567,21 +567,19 @@ def physics_step(lay: ContactLayout, c: CF2X, drones, lms: Landmarks, rpm: Array
 
 
 def drone_steps(lay: ContactLayout, c: CF2X, drones, rpm: Array, mode: str, iterations: int,
-                ls_iterations: int, steps: int, contact_before: Array, axes: tuple[str, ...] = ()):
+                ls_iterations: int, steps: int, axes: tuple[str, ...] = ()):
     """``steps`` physics steps of a scene without landmarks (``lay.num_landmarks == 0``: the
     state-only scene, or the drones of an env whose landmarks sleep): (drones, contact [A]).
 
     Equal to ``steps`` calls of ``physics_step`` (the contact flags or-ed over them), in fewer
-    kernels. A swarm in the air has no active row on most env steps, and there each
-    ``physics_step`` takes its contact-free branch: free flight, after computing the rows'
-    distances and testing them. So the env step first flies all ``steps`` free, then computes
-    the distances of every step's starting state at once and tests them once; if none was
-    touching (distance <= 0: no row active, no contact flag), every ``physics_step`` would have
-    flown free from the same states, and the free flight is the answer. Otherwise the steps are
-    redone one by one with the solve. That redo is taken directly when a drone of the batch was
-    in contact during the last env step (``contact_before`` [A]): a swarm on the ground does not
-    fly free first in vain.
-    ``axes``: the enclosing ``vmap`` axes, over which both tests are taken (``physics_step``).
+    kernels and one test instead of ``steps``. A swarm in the air has no active row on most env
+    steps, and there each ``physics_step`` takes its contact-free branch: free flight, after
+    computing the rows' distances and testing them. So the env step first flies all ``steps``
+    free, then computes the distances of every step's starting state at once and tests them
+    once: if none was touching (distance <= 0: no row active, no contact flag), every
+    ``physics_step`` would have flown free from the same states, and the free flight is the
+    answer; otherwise the steps are redone one by one with the solve. ``axes``: the enclosing
+    ``vmap`` axes, over which the test is taken (``physics_step``).
     """
     assert lay.num_landmarks == 0, "drone_steps is for a scene without landmarks"
     ft = drones.pos.dtype
@@ -597,19 +595,16 @@ def drone_steps(lay: ContactLayout, c: CF2X, drones, rpm: Array, mode: str, iter
 
         return jax.lax.scan(sub, (drones, jnp.zeros((a,), bool)), None, length=steps)[0]
 
-    def free_first():
-        zero = jnp.zeros_like(drones.pos)  # the solve's forces when no row is active
+    zero = jnp.zeros_like(drones.pos)  # the solve's forces when no row is active
 
-        def sub(d, _):
-            return dynamics.pyb_step(d, rpm, c, mode, contact_force=zero, contact_torque_b=zero), d
+    def free(d, _):
+        return dynamics.pyb_step(d, rpm, c, mode, contact_force=zero, contact_torque_b=zero), d
 
-        end, starts = jax.lax.scan(sub, drones, None, length=steps, unroll=True)
+    end, starts = jax.lax.scan(free, drones, None, length=steps, unroll=True)
 
-        def dist_of(d):  # the rows' distances that ``physics_step`` computes from state d
-            x = jnp.concatenate([jnp.zeros((1, 3), ft), d.pos])
-            return collide(lay, c, x, jnp.concatenate([eye, rot.quat_to_mat(d.quat)]))[0]
+    def dist_of(d):  # the rows' distances that ``physics_step`` computes from state d
+        x = jnp.concatenate([jnp.zeros((1, 3), ft), d.pos])
+        return collide(lay, c, x, jnp.concatenate([eye, rot.quat_to_mat(d.quat)]))[0]
 
-        touch = jax.vmap(dist_of)(starts) <= 0  # [steps, C]: active (< 0) or flagged as contact
-        return jax.lax.cond(any_of(touch, axes), solved, lambda: (end, jnp.zeros((a,), bool)))
-
-    return jax.lax.cond(any_of(contact_before, axes), solved, free_first)
+    touch = jax.vmap(dist_of)(starts) <= 0  # [steps, C]: active (< 0) or flagged as contact
+    return jax.lax.cond(any_of(touch, axes), solved, lambda: (end, jnp.zeros((a,), bool)))

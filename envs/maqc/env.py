@@ -334,22 +334,20 @@ class MAQCEnv:
         init = (drones, data, jnp.zeros((self.num_agents,), bool))
         return jax.lax.scan(sub, init, None, length=self.c.aggr_phy_steps)[0]
 
-    def _drone_substeps(self, lay: contacts.ContactLayout, drones, rpm: Array, contact_before: Array,
-                        axes: tuple[str, ...]):
+    def _drone_substeps(self, lay: contacts.ContactLayout, drones, rpm: Array, axes: tuple[str, ...]):
         """``_substeps`` of backend='jax_contacts' in a scene without landmarks (``lay``): the
         free flight of a swarm in the air is tested once per env step (``contacts.drone_steps``)."""
         cfg = self.cfg
         with jax.named_scope("physics"):
             return contacts.drone_steps(lay, self.c, drones, rpm, cfg.physics, cfg.solver_iterations,
-                                        cfg.ls_iterations, self.c.aggr_phy_steps, contact_before, axes)
+                                        cfg.ls_iterations, self.c.aggr_phy_steps, axes)
 
-    def _frozen_substeps(self, drones, data, rpm: Array, contact_before: Array, axes: tuple[str, ...] = ()):
+    def _frozen_substeps(self, drones, data, rpm: Array, axes: tuple[str, ...] = ()):
         """``_substeps`` with the landmarks asleep: the drones step in the drones-only scene (their
-        dofs come first in both), the landmarks hold their poses at zero velocity.
-        ``contact_before``: the drones' contact flags of the last env step."""
+        dofs come first in both), the landmarks hold their poses at zero velocity."""
         a, sm = self.num_agents, self._sleep
         if self._contacts is not None:
-            drones, contact = self._drone_substeps(sm.layout, drones, rpm, contact_before, axes)
+            drones, contact = self._drone_substeps(sm.layout, drones, rpm, axes)
             return drones, _at_rest(data), contact
         small = sm.data.replace(qpos=data.qpos[: 7 * a], qvel=data.qvel[: 6 * a],
                                 qacc_warmstart=data.qacc_warmstart[: 6 * a], time=data.time)
@@ -375,11 +373,11 @@ class MAQCEnv:
 
         def full():
             if self._contacts is not None and self._contacts.num_landmarks == 0:
-                drones, contact = self._drone_substeps(self._contacts, state.drones, rpm, state.contact, axes)
+                drones, contact = self._drone_substeps(self._contacts, state.drones, rpm, axes)
                 return drones, state.data, contact  # data: the scene's (empty) landmarks
             return self._substeps(state.drones, state.data, rpm, functools.partial(self.physics_step, axes=axes))
 
-        frozen = lambda: self._frozen_substeps(state.drones, state.data, rpm, state.contact, axes)  # noqa: E731
+        frozen = lambda: self._frozen_substeps(state.drones, state.data, rpm, axes)  # noqa: E731
         if self._sleep is None or physics == "full":
             drones, data, contact = full()
         elif physics == "frozen":
