@@ -7,8 +7,7 @@ actions in E envs of its task and action layer, with the landmarks loaded (the v
 physics, no camera) and ``AutoReset``, through ``step_batch`` as the trainer steps envs. Prints
 the share of env steps whose landmarks sleep, of batch steps where all envs' landmarks sleep
 (the drones-only branch) and where none do, of batch steps that fly free (the drones-only branch
-with no drone touching anything in the step or the last one: ``contacts.drone_steps`` takes its
-free flight), then env steps/s with ``sleeping_landmarks`` off and
+with no drone touching anything: ``contacts.drone_steps`` keeps its free flight), then env steps/s with ``sleeping_landmarks`` off and
 on (median of 3 calls of one compiled scan) and the compile times. The env takes the run's
 ``reset_controller`` and ``--backend`` (default: the run's).
 """
@@ -74,8 +73,7 @@ def main(argv=None):
             line += (f"; env steps asleep {a.mean():.3f}, batch steps all asleep {a.all(1).mean():.3f}, "
                      f"none asleep {(~a).all(1).mean():.3f}")
             t = np.asarray(touched)  # some drone of the batch touched something in the step
-            free = a.all(1) & ~t & ~np.concatenate([[False], t[:-1]])
-            line += f"; batch steps flown free (all asleep, no drone touching in this step or the last) {free.mean():.3f}"
+            line += f"; batch steps flown free (all asleep, no drone touching) {(a.all(1) & ~t).mean():.3f}"
         print(line, flush=True)
 
 
