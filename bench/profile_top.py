@@ -88,7 +88,8 @@ def instrument_mjx():
 SCOPES = {"action_layer", "physics", "camera", "primary_drones", "primary_landmarks", "shadows",
           "forward", "fwd_position", "fwd_velocity", "fwd_actuation", "fwd_acceleration", "solve", "euler",
           "sensor_pos", "sensor_vel", "sensor_acc",
-          "collide", "rows", "direction", "linesearch"}  # the last four: backend="jax_contacts" (contacts.py)
+          "collide", "rows", "direction", "linesearch",  # these and the next two: backend="jax_contacts"
+          "free_flight", "contact_test"}
 
 
 def op_names(hlo_text):

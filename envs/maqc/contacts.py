@@ -600,11 +600,13 @@ def drone_steps(lay: ContactLayout, c: CF2X, drones, rpm: Array, mode: str, iter
     def free(d, _):
         return dynamics.pyb_step(d, rpm, c, mode, contact_force=zero, contact_torque_b=zero), d
 
-    end, starts = jax.lax.scan(free, drones, None, length=steps, unroll=True)
+    with jax.named_scope("free_flight"):  # scopes name the kernels in a profile
+        end, starts = jax.lax.scan(free, drones, None, length=steps, unroll=True)
 
     def dist_of(d):  # the rows' distances that ``physics_step`` computes from state d
         x = jnp.concatenate([jnp.zeros((1, 3), ft), d.pos])
         return collide(lay, c, x, jnp.concatenate([eye, rot.quat_to_mat(d.quat)]))[0]
 
-    touch = jax.vmap(dist_of)(starts) <= 0  # [steps, C]: active (< 0) or flagged as contact
+    with jax.named_scope("contact_test"):
+        touch = jax.vmap(dist_of)(starts) <= 0  # [steps, C]: active (< 0) or flagged as contact
     return jax.lax.cond(any_of(touch, axes), solved, lambda: (end, jnp.zeros((a,), bool)))
