@@ -161,6 +161,21 @@ def test_free_flight_equals_the_jax_backend_bit_for_bit():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_dyn_physics_ignores_the_contacts_as_with_the_other_backends():
+    """DYN never calls stepSimulation: with backend='jax_contacts' its drones move as with
+    backend='jax', bit for bit, also where the free flight of ``drone_steps`` would differ."""
+    out = {}
+    for backend in ("jax", "jax_contacts"):
+        env = envs.make("flock", 3, "PID", obs="kin", backend=backend, physics="DYN")
+        s = env.reset(KEY)
+        step = jax.jit(env.step)
+        for t in range(10):
+            s = step(s, jnp.full((3, 3), 0.5 if t < 5 else -0.5))
+        out[backend] = s.drones
+    for a, b in zip(jax.tree.leaves(out["jax"]), jax.tree.leaves(out["jax_contacts"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_the_contact_free_branch_is_the_solve_of_no_active_row():
     """A batch of two envs: env 0's drones start on the ground (active rows), env 1 is the
     reset, whose drones hover and whose landmarks fall through the air for the first steps.

@@ -372,7 +372,7 @@ class MAQCEnv:
             ctrl, rpm = self.action_to_rpm(state, action)
 
         def full():
-            if self._contacts is not None and self._contacts.num_landmarks == 0:
+            if self._contacts is not None and self._contacts.num_landmarks == 0 and self.cfg.physics != "DYN":
                 drones, contact = self._drone_substeps(self._contacts, state.drones, rpm, axes)
                 return drones, state.data, contact  # data: the scene's (empty) landmarks
             return self._substeps(state.drones, state.data, rpm, functools.partial(self.physics_step, axes=axes))
