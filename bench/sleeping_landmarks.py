@@ -7,8 +7,9 @@ actions in E envs of its task and action layer, with the landmarks loaded (the v
 physics, no camera) and ``AutoReset``, through ``step_batch`` as the trainer steps envs. Prints
 the share of env steps whose landmarks sleep, of batch steps where all envs' landmarks sleep
 (the drones-only branch) and where none do, of batch steps that fly free (the drones-only branch
-with no drone touching anything: ``contacts.drone_steps`` keeps its free flight), then env steps/s with ``sleeping_landmarks`` off and
-on (median of 3 calls of one compiled scan) and the compile times. The env takes the run's
+with no drone touching anything: ``contacts.drone_steps`` keeps its free flight), then env steps/s
+with ``sleeping_landmarks`` off and on (median of 3 calls of one compiled scan) and the compile
+times. The env takes the run's
 ``reset_controller`` and ``--backend`` (default: the run's).
 """
 

@@ -565,7 +565,6 @@ def physics_step(lay: ContactLayout, c: CF2X, drones, lms: Landmarks, rpm: Array
     return drones, lms, contact_flags(lay, dist)
 
 
-
 def drone_steps(lay: ContactLayout, c: CF2X, drones, rpm: Array, mode: str, iterations: int,
                 ls_iterations: int, steps: int, axes: tuple[str, ...] = ()):
     """``steps`` physics steps of a scene without landmarks (``lay.num_landmarks == 0``: the

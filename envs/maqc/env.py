@@ -81,6 +81,9 @@ class MAQCEnv:
             self.mjx_model = mjx.put_model(self.mj_model, device=jax.local_devices()[0], impl="jax")
             self._geom_drone = jnp.asarray(self.scene_info.geom_drone)
             self.block_plan = self._plan(self.mj_model)
+        # backend='jax_contacts' without landmarks and with a PYB physics mode (DYN moves the drones
+        # without contacts): an env step's free flight is tested once (contacts.drone_steps)
+        self._free_flight = self._contacts is not None and not self.landmarks and cfg.physics != "DYN"
         self._sleep = None  # the drones-only scene of sleeping landmarks (sleep.py)
         if cfg.sleeping_landmarks and self._contacts is not None:
             self._sleep = _DronesOnly(layout=contacts.layout(self.num_agents, drone, landmarks=False,
@@ -372,7 +375,7 @@ class MAQCEnv:
             ctrl, rpm = self.action_to_rpm(state, action)
 
         def full():
-            if self._contacts is not None and self._contacts.num_landmarks == 0 and self.cfg.physics != "DYN":
+            if self._free_flight:
                 drones, contact = self._drone_substeps(self._contacts, state.drones, rpm, axes)
                 return drones, state.data, contact  # data: the scene's (empty) landmarks
             return self._substeps(state.drones, state.data, rpm, functools.partial(self.physics_step, axes=axes))
