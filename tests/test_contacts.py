@@ -270,11 +270,14 @@ def test_drone_steps_are_the_step_by_step_solve():
 
 def test_landing_and_resting_landmarks_agree_with_mjx():
     """Motors off from the reset: drones fall 0.1 m and land, the landmarks drop onto the ground
-    and settle; after 1 s the poses agree with backend='mjx', the drones rest at their half-height
-    and touch the ground, and the contact flags agree with MJX's on more than 95 % of the steps."""
+    and settle; after 1 s the poses agree with a converged MJX solve, the drones rest at their
+    half-height and touch the ground, and the contact flags agree with MJX's on more than 95 % of
+    the steps. The closed form runs its default iterations; MJX runs 8, because its default 2 are
+    at the edge of convergence at this touchdown (1.4 m/s): on some CPUs (XLA's AVX-512 code)
+    they bounce the drones and tip them over (``bench/landing_iterations.py``, docs/physics.md)."""
     out = {}
-    for backend in ("mjx", "jax_contacts"):
-        env = envs.make("flock", A, "RPM", obs="kin", landmarks=True, backend=backend)
+    for backend, extra in (("mjx", dict(solver_iterations=8)), ("jax_contacts", {})):
+        env = envs.make("flock", A, "RPM", obs="kin", landmarks=True, backend=backend, **extra)
         s = env.reset(KEY)
         step = jax.jit(env.step)
         flags = []
