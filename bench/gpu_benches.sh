@@ -51,6 +51,9 @@ g_members() {
   # members in one program (issue 13's sweep target: 5 seeds <= 1.5x one seed's wall-clock), one
   # seed first so that the ratios come from one call on one card; 40 seeds time 2 chunks of one
   # iteration (the steady one is the second), the others 2 of two
+  # first the policy's forward pass of the rollout at 5 seeds, vmapped (grouped convolutions)
+  # against one seed after another: the part of an iteration that grew 8x from 1 to 5 seeds at f5601da
+  run 90 python3 bench/rollout_latency.py --envs 20 --agents 4 --what act,act-map --seeds 5
   run 100 python3 bench/train_throughput.py --variant trvae --num-seeds 1 | tail -1
   run 110 python3 bench/train_throughput.py --variant trvae --num-seeds 5 | tail -1
   run 130 python3 bench/train_throughput.py --variant trvae --num-seeds 10 | tail -1

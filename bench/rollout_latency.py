@@ -8,10 +8,15 @@ drawn on the device), timed after a warm-up; the rows split the trainer's rollou
 * ``env``: the vision env (``step_batch``: physics + camera with the 24 Hz render hold);
 * ``env-every``: the vision env rendering every step;
 * ``camera``: the camera alone on the same poses;
-* ``act``: the policy's forward pass (encoder + actor + critic) on E x N frames;
+* ``act``: the policy's forward pass (encoder + actor + critic) on E x N frames; with
+  ``--seeds S``, S parameter sets on S x E x N frames, vmapped over the seeds as the trainer
+  runs its members (a vmap turns each convolution into a grouped one);
+* ``act-map``: the same S forward passes one seed after another (``lax.map``), each with
+  ungrouped convolutions: what the trainer would gain by not vmapping the members' networks;
 * ``rollout``: act + env step, as the trainer runs it.
 
     python bench/rollout_latency.py --envs 20 --agents 4
+    python bench/rollout_latency.py --what act,act-map --seeds 5
 """
 
 from __future__ import annotations
@@ -51,6 +56,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--what", default="physics,physics-lm,env,env-every,camera,act,rollout")
+    ap.add_argument("--seeds", type=int, default=1, help="parameter sets of the act and act-map rows")
     ap.add_argument("--env-options", default="", help="extra env options, e.g. solver_iterations=2,ls_iterations=4")
     args = ap.parse_args(argv)
     e, n, t = args.envs, args.agents, args.steps
@@ -103,6 +109,27 @@ def main(argv=None):
                 return jax.lax.scan(body, jnp.uint32(0), jax.random.split(jax.random.PRNGKey(1), t))[0]
 
             arg = s0
+        elif what == "act-map" or (what == "act" and args.seeds > 1):
+            sd = args.seeds
+            s0 = jax.jit(jax.vmap(vision.reset))(jax.random.split(jax.random.PRNGKey(0), e))
+            obs0 = jax.tree.map(lambda x: jnp.broadcast_to(x, (sd,) + x.shape), s0.obs)
+            # one init per seed, stacked: a vmapped init batches the orthogonal init's QR, which on a
+            # 2-core CPU can hang in jaxlib's batched LAPACK (../shared/notes/mjx-platform.md)
+            inits = [model.init(k, n) for k in jax.random.split(jax.random.PRNGKey(0), sd)]
+            p_s = jax.tree.map(lambda *xs: jnp.stack(xs), *inits)
+            members = jax.vmap if what == "act" else (lambda f: lambda *xs: jax.lax.map(lambda x: f(*x), xs))
+
+            def fn(arg):
+                p, obs = arg
+
+                def body(obs, k):
+                    keys = jax.random.split(k, sd)
+                    _, logp, v = members(lambda pp, o, kk: model.act(pp, o, kk))(p, obs, keys)
+                    return obs.replace(pixels=obs.pixels + (jnp.sum(v) > 1e9).astype(jnp.uint8)), logp
+
+                return jnp.sum(jax.lax.scan(body, obs, jax.random.split(jax.random.PRNGKey(1), t))[1])
+
+            arg = (p_s, obs0)
         elif what in ("act", "rollout"):
             s0 = jax.jit(jax.vmap(vision.reset))(jax.random.split(jax.random.PRNGKey(0), e))
             only_act = what == "act"
@@ -121,7 +148,10 @@ def main(argv=None):
         else:
             raise SystemExit(f"unknown --what entry {what!r}")
         dt, comp = _time(fn, arg, args.repeats)
-        print(f"| {what} | {1e3 * dt / t:.3f} ms/step | {e * t / dt:,.0f} env steps/s | compile {comp:.1f} s |", flush=True)
+        sd = args.seeds if what in ("act", "act-map") else 1
+        label = f"{what}, {sd} seeds" if sd > 1 else what
+        print(f"| {label} | {1e3 * dt / t:.3f} ms/step | {sd * e * t / dt:,.0f} env steps/s (all seeds) | compile {comp:.1f} s |",
+              flush=True)
 
 
 if __name__ == "__main__":
