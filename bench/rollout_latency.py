@@ -59,6 +59,8 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, default=1, help="parameter sets of the act and act-map rows")
     ap.add_argument("--env-options", default="", help="extra env options, e.g. solver_iterations=2,ls_iterations=4")
     args = ap.parse_args(argv)
+    if args.seeds < 1:
+        ap.error(f"--seeds must be at least 1, got {args.seeds}")
     e, n, t = args.envs, args.agents, args.steps
     extra = {}
     for item in filter(None, args.env_options.split(",")):
