@@ -90,6 +90,7 @@ def main(argv=None):
     vision = env_of()
     model = make_model(cfg, vision.action_size)
     params = model.init(jax.random.PRNGKey(0), n)
+    vision_s0 = lambda: jax.jit(jax.vmap(vision.reset))(jax.random.split(jax.random.PRNGKey(0), e))  # noqa: E731
     for what in args.what.split(","):
         if what == "physics":
             fn, arg = env_scan(env_of(obs="kin"))
@@ -100,7 +101,7 @@ def main(argv=None):
         elif what == "env-every":
             fn, arg = env_scan(env_of(render_every=1))
         elif what == "camera":
-            s0 = jax.jit(jax.vmap(vision.reset))(jax.random.split(jax.random.PRNGKey(0), e))
+            s0 = vision_s0()
 
             def fn(s):
                 def body(acc, k):
@@ -113,7 +114,7 @@ def main(argv=None):
             arg = s0
         elif what == "act-map" or (what == "act" and args.seeds > 1):
             sd = args.seeds
-            s0 = jax.jit(jax.vmap(vision.reset))(jax.random.split(jax.random.PRNGKey(0), e))
+            s0 = vision_s0()
             obs0 = jax.tree.map(lambda x: jnp.broadcast_to(x, (sd,) + x.shape), s0.obs)
             # one init per seed, stacked: a vmapped init batches the orthogonal init's QR, which on a
             # 2-core CPU can hang in jaxlib's batched LAPACK (../shared/notes/mjx-platform.md)
@@ -133,7 +134,7 @@ def main(argv=None):
 
             arg = (p_s, obs0)
         elif what in ("act", "rollout"):
-            s0 = jax.jit(jax.vmap(vision.reset))(jax.random.split(jax.random.PRNGKey(0), e))
+            s0 = vision_s0()
             only_act = what == "act"
 
             def fn(s):
@@ -152,7 +153,7 @@ def main(argv=None):
         dt, comp = _time(fn, arg, args.repeats)
         sd = args.seeds if what in ("act", "act-map") else 1
         label = f"{what}, {sd} seeds" if sd > 1 else what
-        print(f"| {label} | {1e3 * dt / t:.3f} ms/step | {sd * e * t / dt:,.0f} env steps/s (all seeds) | compile {comp:.1f} s |",
+        print(f"| {label} | {1e3 * dt / t:.3f} ms/step | {sd * e * t / dt:,.0f} env steps/s{" (all seeds)" if sd > 1 else ""} | compile {comp:.1f} s |",
               flush=True)
 
 
