@@ -153,7 +153,7 @@ def main(argv=None):
         dt, comp = _time(fn, arg, args.repeats)
         sd = args.seeds if what in ("act", "act-map") else 1
         label = f"{what}, {sd} seeds" if sd > 1 else what
-        print(f"| {label} | {1e3 * dt / t:.3f} ms/step | {sd * e * t / dt:,.0f} env steps/s{" (all seeds)" if sd > 1 else ""} | compile {comp:.1f} s |",
+        print(f"| {label} | {1e3 * dt / t:.3f} ms/step | {sd * e * t / dt:,.0f} env steps/s{' (all seeds)' if sd > 1 else ''} | compile {comp:.1f} s |",
               flush=True)
 
 
