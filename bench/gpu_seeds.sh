@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Seeds one after another in one GPU call: bash bench/gpu_seeds.sh NAME DEADLINE_S "SEEDS" [train.py args]
+#
+# Trains seed s of a row as its own one-seed program in runs/NAME-s<s> (bench/gpu_call.sh for each,
+# so each run dir resumes from runs/carry/NAME-s<s>.tgz or an earlier call's checkpoint, and comes
+# back as $OUT/NAME-s<s>.tgz). Why not --num-seeds: on an H100 at f5601da one 5-seed TRVAE program
+# took longer than five one-seed programs in a row (docs/benchmarks.md); the seeds after the first
+# load their compiled program from the XLA cache. A seed whose run is complete costs only its
+# start-up; the call stops starting seeds when fewer than 60 s are left before DEADLINE_S (seconds
+# of this script), and a seed cut by the deadline stops cleanly with a checkpoint that the next
+# call resumes. The device tool returns at most 8 files: 7 seeds and the compilation cache.
+set -u
+name=$1 deadline=$2 seeds=$3; shift 3
+for s in $seeds; do
+  left=$((deadline - SECONDS))
+  [ "$left" -ge 60 ] || { echo "seed $s not started: ${left} s left"; continue; }
+  echo "== seed $s (${left} s left)"
+  bash bench/gpu_call.sh "$name-s$s" "$left" --seed "$s" "$@" 2>&1 | grep -v warp | tail -25
+done
