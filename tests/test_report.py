@@ -84,6 +84,30 @@ def test_table1_layout_picks_the_reproduction_setting_and_says_what_is_missing(t
     assert "| -35.5 ± 11.5 (2) |" in only
 
 
+def test_table1_prefers_a_complete_run_and_names_its_contacts(tmp_path):
+    """A partial MJX row gives way to a complete closed-form one, and the entry says which physics
+    it ran on; the candidates are spelled as ``method_name`` spells the configs' methods."""
+    jcs = {"backend": "jax_contacts", "reset_controller": True, "sleeping_landmarks": True}
+    assert report.method_name(config.make_config("paper", variant="trvae", env=jcs)) in \
+        report.table1_candidates("flock-PID-n4", "trvae")[0]
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    mjx = report.summarize_run(str(_fake_run(tmp_path / "a", "trvae", env={"reset_controller": True})))
+    for s in mjx:
+        s.update(complete=False, env_steps=1_000_000)
+    closed = report.summarize_run(str(_fake_run(tmp_path / "b", "trvae", env=jcs)))
+
+    def entry(summaries):
+        row = [line for line in report.render_table1(summaries).splitlines() if line.startswith("| flock-PID-n4 | ours |")]
+        return row[0].split(" | ")[6]  # the MA-TRVAE column
+
+    assert entry(mjx + closed) == "-35.5 ± 11.5 (2, closed-form contacts + sleeping landmarks)"
+    assert entry(mjx) == "-35.5 ± 11.5 (2, 1M of 2M steps)"  # the partial run when it is all there is
+    for s in mjx:
+        s.update(complete=True)
+    assert entry(mjx + closed) == "-35.5 ± 11.5 (2)"  # complete with MJX's contacts: MJX's
+
+
 def test_figure_data_wall_clock_posterior_and_beta2(tmp_path):
     """Fig. 1, 4 and 17's data from the summaries, against the fake runs' closed forms."""
     ts = report.summarize_run(str(_fake_run(tmp_path / "ts")))

@@ -202,6 +202,22 @@ TABLE1_CELLS = tuple(f"{t}-{a}-n4" for t in ("flock", "leader_follower") for a i
 TABLE1_METHODS = (("MAPPO (TrueState)", "truestate"), ("MAPPO (pixels)", "pixels"), ("AE", "ae"),
                   ("beta-VAE", "vae"), ("MA-TRVAE", "trvae"), ("MAPPO + MA2CL", "ma2cl"), ("MAT", "mat"))
 FRESH = "env.reset_controller=True"  # fresh PID controllers: the setting that reproduces Table 1 (docs/results.md)
+# The physics a Table 1 entry may come from, in order of preference: MJX's contacts (the default),
+# then the closed-form ones (docs/physics.md), alone or with sleeping landmarks.
+CONTACTS = ((), ("env.backend=jax_contacts",), ("env.backend=jax_contacts", "env.sleeping_landmarks=True"))
+
+
+def _method(variant: str, fields) -> str:
+    """A method name as ``method_name`` spells it: the fields sorted, none for the paper preset."""
+    return f"{variant}[{','.join(sorted(fields))}]" if fields else variant
+
+
+def table1_candidates(cell: str, variant: str) -> list[list[str]]:
+    """The methods that may fill the (cell, variant) entry of Table 1, in groups, preferred first:
+    in the PID cells fresh controllers before the original's carry-over; in each group MJX's
+    contacts before the closed-form ones."""
+    settings = [(FRESH,), ()] if "-PID-" in cell else [()]
+    return [[_method(variant, s + c) for c in CONTACTS] for s in settings]
 
 
 def _entry(ss: list[dict]) -> str:
@@ -211,21 +227,34 @@ def _entry(ss: list[dict]) -> str:
     txt = f"{np.mean(tr):.1f} ± {np.std(tr):.1f}" if len(tr) > 1 else f"{tr[0]:.1f}"
     steps = min(s["env_steps"] for s in ss)
     part = "" if all(s["complete"] for s in ss) else f", {steps / 1e6:.3g}M of {ss[0]['budget'] / 1e6:.3g}M steps"
+    if "env.backend=jax_contacts" in ss[0]["method"]:
+        part += ", closed-form contacts" + (" + sleeping landmarks" if "sleeping_landmarks=True" in ss[0]["method"] else "")
     return f"{txt} ({len(tr)}{part})"
+
+
+def table1_entry(summaries: list[dict], cell: str, variant: str) -> list[dict]:
+    """The seeds of the run that fills a Table 1 entry: the first group of ``table1_candidates``
+    with a run, and in it the first method whose seeds all finished the budget, else its first
+    method with seeds; [] where no candidate has any."""
+    for group in table1_candidates(cell, variant):
+        found = [[s for s in summaries if s["cell"] == cell and s["method"] == m] for m in group]
+        found = [ss for ss in found if ss]
+        if found:
+            return next((ss for ss in found if all(s["complete"] for s in ss)), found[0])
+    return []
 
 
 def render_table1(summaries: list[dict]) -> str:
     """Markdown in Table 1's layout: a row of ours and a row of the paper's per cell, a column per
     method; ours is the training-episode return (last 10 %, seed mean ± std, seeds in brackets)
-    of the paper-preset run, with fresh controllers in the PID cells; "not run" where none exists."""
+    of the paper-preset run, with fresh controllers in the PID cells (``table1_entry``: a complete run
+    before a partial one, MJX's contacts before the closed form's); "not run" where none exists."""
     head = "| cell | | " + " | ".join(t for t, _ in TABLE1_METHODS) + " |"
     lines = [head, "| --- | --- | " + " | ".join("---:" for _ in TABLE1_METHODS) + " |"]
     for cell in TABLE1_CELLS:
         ours, paper = [], []
         for _, variant in TABLE1_METHODS:
-            want = [f"{variant}[{FRESH}]", variant] if "-PID-" in cell else [variant]
-            ss = next(([s for s in summaries if s["cell"] == cell and s["method"] == m] for m in want
-                       if any(s["cell"] == cell and s["method"] == m for s in summaries)), [])
+            ss = table1_entry(summaries, cell, variant)
             ours.append(_entry(ss) if ss else "not run")
             p = PAPER.get(cell, {}).get(variant)
             paper.append("not transcribed" if p is None else (f"{p[0]:.2f} ± {p[1]:.2f}" if p[1] else f"{p[0]:.2f}"))
