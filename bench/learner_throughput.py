@@ -7,10 +7,13 @@ x N agents (4000 images for N = 4); 20 steps are scanned inside one compiled cal
     python bench/learner_throughput.py --variants trvae,pixels --pairs 1000,4096
     python bench/learner_throughput.py --variants trvae,pixels --precision fp32,bf16   # an A/B in one process
     python bench/learner_throughput.py --variants trvae --seeds 1,5   # K seeds' steps vmapped, as --num-seeds runs them
+    python bench/learner_throughput.py --variants trvae --seeds 5 --seeds-learner vmap,loop   # TrainConfig.seeds_learner
 
 With ``--seeds K`` the step is ``vmap``-ed over K independent parameter sets and minibatches (the
 trainer's seed axis), and images/s counts all K: per-image cost against K = 1 says what batching
 seeds buys in the learner (a vmapped conv over K kernels becomes one grouped convolution).
+``--seeds-learner loop`` runs the K seeds' steps one after another inside the same vmapped program
+instead (``jax.custom_batching.sequential_vmap``), as ``--set seeds_learner=loop`` does in training.
 """
 
 from __future__ import annotations
@@ -32,11 +35,12 @@ from trvae_jax.model import make_model  # noqa: E402
 from trvae_jax.trainer import make_optimizer  # noqa: E402
 
 
-def bench(variant, pairs, n, steps=20, repeats=3, precision="fp32", seeds=1):
+def bench(variant, pairs, n, steps=20, repeats=3, precision="fp32", seeds=1, seeds_learner="vmap"):
     cfg = config.make_config("paper", variant=variant, agents=n, precision=precision)
     model = make_model(cfg, 3)
     opt = make_optimizer(cfg, model.groups)
-    params = jax.vmap(lambda k: model.init(k, n))(jax.random.split(jax.random.PRNGKey(0), seeds))
+    # seed by seed, as the trainer inits (a vmapped init hangs the 2-core CPU: batched LAPACK)
+    params = jax.jit(lambda ks: jax.lax.map(lambda k: model.init(k, n), ks))(jax.random.split(jax.random.PRNGKey(0), seeds))
     rng = np.random.default_rng(0)
     batch = dict(pixels=jnp.asarray(rng.integers(0, 256, (seeds, pairs, n, 48, 64, 4), dtype=np.uint8)),
                  action=jnp.zeros((seeds, pairs, n, 3)), log_prob=jnp.zeros((seeds, pairs, n)) - 2.0,
@@ -51,7 +55,8 @@ def bench(variant, pairs, n, steps=20, repeats=3, precision="fp32", seeds=1):
         u, o = opt.update(g, o, p)
         return optax.apply_updates(p, u), o, m["total_loss"]
 
-    step_all = one_step if seeds == 1 else jax.vmap(one_step, in_axes=(0, 0, 0, 0, None))
+    per_seed = jax.custom_batching.sequential_vmap(one_step) if seeds_learner == "loop" else one_step
+    step_all = one_step if seeds == 1 else jax.vmap(per_seed, in_axes=(0, 0, 0, 0, None))
 
     def run(params, opt_state, key):
         def step(carry, k):
@@ -85,20 +90,27 @@ def main(argv=None):
     ap.add_argument("--agents", type=int, default=4)
     ap.add_argument("--precision", default="fp32", help="comma-separated: fp32, bf16 (TrainConfig.precision)")
     ap.add_argument("--seeds", default="1", help="comma-separated K: K seeds' steps vmapped in one program")
+    ap.add_argument("--seeds-learner", default="vmap", help="comma-separated: vmap, loop (TrainConfig.seeds_learner)")
     ap.add_argument("--steps", type=int, default=20, help="minibatch steps scanned in one timed call")
     ap.add_argument("--repeats", type=int, default=3, help="timed calls (the median is reported)")
     args = ap.parse_args(argv)
     dev = jax.devices()[0]
     print(f"# device: {dev.platform} {dev.device_kind}, jax {jax.__version__}, N={args.agents}", flush=True)
-    print("| variant | precision | seeds | images per step and seed | images/s, all seeds | ms per step | compile s |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |", flush=True)
+    modes = args.seeds_learner.split(",")
+    bad = [m for m in modes if m not in config.SEEDS_LEARNERS]
+    if bad:
+        ap.error(f"--seeds-learner: {', '.join(bad)} is not one of {', '.join(config.SEEDS_LEARNERS)}")
+    print("| variant | precision | seeds | seeds learner | images per step and seed | images/s, all seeds | ms per step | compile s |")
+    print("| --- | --- | ---: | --- | ---: | ---: | ---: | ---: |", flush=True)
     for v in args.variants.split(","):
         for p in map(int, args.pairs.split(",")):
             for prec in args.precision.split(","):
                 for k in map(int, args.seeds.split(",")):
-                    comp, ips, ms = bench(v, p, args.agents, steps=args.steps, repeats=args.repeats, precision=prec,
-                                          seeds=k)
-                    print(f"| {v} | {prec} | {k} | {p * args.agents} | {ips:,.0f} | {ms:.1f} | {comp:.1f} |", flush=True)
+                    for mode in modes if k > 1 else ["-"]:
+                        comp, ips, ms = bench(v, p, args.agents, steps=args.steps, repeats=args.repeats, precision=prec,
+                                              seeds=k, seeds_learner=mode)
+                        print(f"| {v} | {prec} | {k} | {mode} | {p * args.agents} | {ips:,.0f} | {ms:.1f} | {comp:.1f} |",
+                              flush=True)
 
 
 if __name__ == "__main__":

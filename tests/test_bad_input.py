@@ -33,6 +33,8 @@ def test_env_step_takes_lists_and_names_a_wrong_shape():
     (dict(ppo={"actor_lr": float("nan")}), "ppo.actor_lr"), (dict(repr={"beta2": -1.0}), "repr.beta2"),
     (dict(repr={"log_sigma_min": 3.0}), "log_sigma_min"), (dict(agents=-3), "agents must be"),
     (dict(precision="fp16"), "precision must be 'fp32' or 'bf16'"),
+    (dict(seeds_learner="pmap"), "seeds_learner must be 'vmap' or 'loop'"),
+    (dict(seeds_learner="loop", num_seeds=2, devices=2, device_mode="members"), "one device at a time"),
     (dict(variant="trvae", env={"state_obs": "full"}), "env.state_obs='full'.*trvae"),
     (dict(ppo={"action_std_init": 0.5}), "ppo.action_std_init"), (dict(ppo={"action_std_init": -0.1}), "initial std"),
     (dict(ppo={"std_param": "softplus"}), "ppo.std_param must be 'sigmoid' or 'exp'"),

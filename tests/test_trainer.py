@@ -158,6 +158,23 @@ def test_save_resume_next_chunk_is_bit_identical(which, request, tmp_path):
     assert tr.chunk._cache_size() == 1
 
 
+def test_seeds_learner_loop_trains_each_seed_as_it_trains_alone():
+    """``seeds_learner='loop'``: in a 2-seed program each seed's update runs unbatched, the same
+    operations as the seed trained alone (a program of its own), so on the CPU its parameters after
+    a chunk equal the lone seed's bit for bit. Vmapped, the grouped convolutions round differently
+    (2e-7 to 1e-6 apart here), which this test tells apart."""
+    small = dict(ppo={"num_envs": 2, "num_steps": 4, "ppo_epoch": 1, "num_mini_batch": 2},
+                 log={"iters_per_chunk": 1, "eval_every": 0, "eval_episodes": 1, "checkpoint_every": 1})
+    cfg = _tiny("pixels", num_seeds=2, seeds_learner="loop", **small)
+    tr = make_train(cfg)
+    both = tr.chunk(tr.init_seeds(seed_keys(cfg)))[0].train.params
+    for s in (0, 1):
+        one_cfg = _tiny("pixels", seed=s, **small)
+        one_tr = make_train(one_cfg)
+        alone = one_tr.chunk(one_tr.init_seeds(seed_keys(one_cfg)))[0].train.params
+        chex.assert_trees_all_equal(jax.tree.map(lambda x: x[s], both), jax.tree.map(lambda x: x[0], alone))
+
+
 def test_trust_region_anchor_is_the_encoder_at_the_iteration_start(trvae_trainer):
     """Spec §1.1: phi_old is refreshed to phi at the start of every iteration; seeds stay distinct."""
     cfg, tr = trvae_trainer

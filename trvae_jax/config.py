@@ -25,6 +25,7 @@ from envs.maqc.options import validate as validate_env
 
 TASK_STEPS = {"flock": 2_000_000, "leader_follower": 1_000_000}  # paper Sec. 5.1
 PRECISIONS = ("fp32", "bf16")  # TrainConfig.precision
+SEEDS_LEARNERS = ("vmap", "loop")  # TrainConfig.seeds_learner
 STD_PARAMS = ("sigmoid", "exp")  # PPOConfig.std_param: networks.GaussianStd
 
 
@@ -179,6 +180,12 @@ class TrainConfig:
     """'fp32', or 'bf16': the image networks' convolutions and large matmuls compute in bfloat16
     (``networks``: parameters, optimiser state, outputs and losses stay float32). The default stays
     fp32 until the reproduction runs show bf16's curves within seed noise (issue 15)."""
+    seeds_learner: str = "vmap"
+    """How a program of several seeds (or sweep members) runs their learner steps: 'vmap' batches
+    them (each convolution becomes a grouped one over the seeds), 'loop' runs one seed's update
+    after another inside the same compiled step (``jax.custom_batching.sequential_vmap``); the
+    rollouts stay batched either way. The same numbers up to rounding; which is faster depends on
+    the card and the seed count (docs/benchmarks.md, "commit 370fa89")."""
 
     @property
     def task_name(self) -> str:
@@ -497,6 +504,12 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"init_policy must be the path of a policy export (or \"\"), got {cfg.init_policy!r}")
     if cfg.precision not in PRECISIONS:
         raise ConfigError(f"precision must be {' or '.join(map(repr, PRECISIONS))}, got {cfg.precision!r}")
+    if cfg.seeds_learner not in SEEDS_LEARNERS:
+        raise ConfigError(f"seeds_learner must be {' or '.join(map(repr, SEEDS_LEARNERS))}, got {cfg.seeds_learner!r}")
+    if cfg.seeds_learner == "loop" and cfg.devices > 1 and cfg.device_mode == "members":
+        raise ConfigError("seeds_learner='loop' runs the seeds' updates one after another, and device_mode='members' "
+                          "spreads the seeds over the devices: the loop would run them one device at a time; "
+                          "use seeds_learner='vmap' (the default) with --device-mode members")
     if cfg.repr.rl_latent not in ("sample", "mean"):
         raise ConfigError(f"repr.rl_latent must be 'sample' or 'mean', got {cfg.repr.rl_latent!r}")
     if cfg.repr.recon_target not in ("sac_ae_5bit", "unit"):

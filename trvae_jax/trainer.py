@@ -179,27 +179,19 @@ def make_train(cfg: TrainConfig) -> Trainer:
         )
         return RunnerState(train, env_state, k_run, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 
-    def make_iteration(cfg_m: TrainConfig) -> Callable:
-        """One training iteration under ``cfg_m``: ``cfg`` with a sweep member's traced values
-        (``RunnerState.hyper``) in place, or ``cfg`` itself. Its model and optimiser are rebuilt
-        from ``cfg_m`` at trace time: same parameter and optimiser-state structure, traced numbers."""
+    def learn(hyper, train, data, aux_data, k_upd, k_diag):
+        """One iteration's update of one seed: ``ppo_epoch`` x ``num_mini_batch`` PPO steps (each
+        followed by the auxiliary task's step on the whole rollout), then the posterior drift and
+        the encoder-gradient diagnostic. ``data``: the rollout's minibatch fields, [T*E, ...].
+        Everything it reads is an argument, the seed's traced hyperparameters too (its model and
+        optimiser are rebuilt from ``hyper`` at trace time), so that with
+        ``cfg.seeds_learner == "loop"`` a vmap over seeds can run it one seed after another."""
+        cfg_m = with_values(cfg, hyper)
         model = make_model(cfg_m, env.action_size)
         optimizer = make_optimizer(cfg_m, model.groups, model.export_groups)
         pc = cfg_m.ppo
 
-        def rollout(params, env_state, key):
-            def step(carry, k):
-                s = carry
-                obs = s.obs
-                action, logp, value = model.act(params, obs, k)
-                s2 = env.step_batch(s, action, seed_axis)
-                out = Transition(obs=_obs_batch(obs), action=action, log_prob=logp, value=value, reward=s2.reward[:, 0],
-                                 done=s2.done, episode_return=jnp.where(s2.done, s2.episode.last_ret, 0.0))
-                return s2, out
-
-            return jax.lax.scan(step, env_state, jax.random.split(key, t))
-
-        def update_minibatch(aux_data, train, xs):
+        def update_minibatch(train, xs):
             """One PPO step on a minibatch, then the auxiliary task's step on the whole rollout."""
             mb, k_loss = xs
             if model.auxiliary is not None:
@@ -219,6 +211,53 @@ def make_train(cfg: TrainConfig) -> Trainer:
                 params, aux, aux_metrics = model.auxiliary.update(params, aux, aux_data, k_aux)
                 metrics.update(aux_metrics)
             return train.replace(params=params, opt_state=opt_state, value_norm=vn, aux=aux), metrics
+
+        def epoch(train, xs):
+            k_perm, k_losses = xs
+            perm = jax.random.permutation(k_perm, t * e)
+            mbs = jax.tree.map(lambda x: x[perm].reshape((pc.num_mini_batch, m_pairs) + x.shape[1:]), data)
+            return jax.lax.scan(update_minibatch, train, (mbs, k_losses))
+
+        train, metrics = jax.lax.scan(epoch, train, update_keys(k_upd, pc.ppo_epoch, pc.num_mini_batch))
+        metrics = jax.tree.map(jnp.mean, metrics)
+        if model.posterior is not None:  # spec §9: KL(q_new || q_old) over all rollout images
+            px = data["pixels"].reshape((pc.num_mini_batch, -1) + data["pixels"].shape[-3:])
+
+            def drift(images):
+                mu, ls = model.posterior(train.params["encoder"], images)
+                mu_o, ls_o = model.posterior(train.phi_old, images)
+                return jnp.mean(losses.gaussian_kl(mu, ls, mu_o, ls_o))
+
+            metrics["posterior_drift"] = jnp.mean(jax.lax.map(drift, px))
+        if model.encoder_terms is not None:  # after the update: phi has moved from phi_old
+            k_pick, k_loss = jax.random.split(k_diag)
+            pick = jax.random.permutation(k_pick, t * e)[:diag_pairs]
+            sub = jax.tree.map(lambda x: x[pick], data)
+            sub["target"] = losses.value_norm_normalize(train.value_norm, sub["return"])
+            metrics.update(encoder_gradients(model, train.params, train.phi_old, sub, k_loss))
+        return train, metrics
+
+    if seed_axis is not None and cfg.seeds_learner == "loop":
+        learn = jax.custom_batching.sequential_vmap(learn)
+
+    def make_iteration(cfg_m: TrainConfig) -> Callable:
+        """One training iteration under ``cfg_m``: ``cfg`` with a sweep member's traced values
+        (``RunnerState.hyper``) in place, or ``cfg`` itself. Its model is rebuilt from ``cfg_m`` at
+        trace time (same parameter structure, traced numbers); ``learn`` rebuilds its own."""
+        model = make_model(cfg_m, env.action_size)
+        pc = cfg_m.ppo
+
+        def rollout(params, env_state, key):
+            def step(carry, k):
+                s = carry
+                obs = s.obs
+                action, logp, value = model.act(params, obs, k)
+                s2 = env.step_batch(s, action, seed_axis)
+                out = Transition(obs=_obs_batch(obs), action=action, log_prob=logp, value=value, reward=s2.reward[:, 0],
+                                 done=s2.done, episode_return=jnp.where(s2.done, s2.episode.last_ret, 0.0))
+                return s2, out
+
+            return jax.lax.scan(step, env_state, jax.random.split(key, t))
 
         def iteration(runner: RunnerState, _):
             train = runner.train
@@ -243,33 +282,9 @@ def make_train(cfg: TrainConfig) -> Trainer:
                         advantage=flat(adv_n))
             data["return"] = flat(returns)
 
-            perm_keys, loss_keys = update_keys(k_upd, pc.ppo_epoch, pc.num_mini_batch)
             aux_data = None if model.auxiliary is None else {"pixels": traj.obs["pixels"], "action": traj.action,
                                                             "done": traj.done}
-
-            def epoch(train, xs):
-                k_perm, k_losses = xs
-                perm = jax.random.permutation(k_perm, t * e)
-                mbs = jax.tree.map(lambda x: x[perm].reshape((pc.num_mini_batch, m_pairs) + x.shape[1:]), data)
-                return jax.lax.scan(functools.partial(update_minibatch, aux_data), train, (mbs, k_losses))
-
-            train, metrics = jax.lax.scan(epoch, train, (perm_keys, loss_keys))
-            metrics = jax.tree.map(jnp.mean, metrics)
-            if model.posterior is not None:  # spec §9: KL(q_new || q_old) over all rollout images
-                px = traj.obs["pixels"].reshape((pc.num_mini_batch, -1) + traj.obs["pixels"].shape[-3:])
-
-                def drift(images):
-                    mu, ls = model.posterior(train.params["encoder"], images)
-                    mu_o, ls_o = model.posterior(train.phi_old, images)
-                    return jnp.mean(losses.gaussian_kl(mu, ls, mu_o, ls_o))
-
-                metrics["posterior_drift"] = jnp.mean(jax.lax.map(drift, px))
-            if model.encoder_terms is not None:  # after the update: phi has moved from phi_old
-                k_pick, k_loss = jax.random.split(k_diag)
-                pick = jax.random.permutation(k_pick, t * e)[:diag_pairs]
-                sub = jax.tree.map(lambda x: x[pick], data)
-                sub["target"] = losses.value_norm_normalize(train.value_norm, sub["return"])
-                metrics.update(encoder_gradients(model, train.params, train.phi_old, sub, k_loss))
+            train, metrics = learn(runner.hyper, train, data, aux_data, k_upd, k_diag)
             n_done = jnp.sum(traj.done)
             metrics["episode_return"] = jnp.where(n_done > 0, jnp.sum(traj.episode_return) / jnp.maximum(n_done, 1), jnp.nan)
             metrics["episodes"] = n_done.astype(jnp.float32)
