@@ -40,10 +40,11 @@ def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
                     help="env.obs_noise_std: comma-separated sigmas (one for shared, one per agent; default 10)")
     ap.add_argument("--reset-controller", action="store_true",
                     help="env.reset_controller: zero the PID controllers at every reset (the original never does)")
-    ap.add_argument("--solver-iterations", type=int, default=None, help="env.solver_iterations: MJX Newton iterations (default 2)")
-    ap.add_argument("--ls-iterations", type=int, default=None, help="env.ls_iterations: MJX line-search iterations (default 4)")
+    ap.add_argument("--solver-iterations", type=int, default=None, help="env.solver_iterations: Newton iterations of the contact solve, closed form's or MJX's (default 2)")
+    ap.add_argument("--ls-iterations", type=int, default=None, help="env.ls_iterations: line-search iterations of the contact solve (default 4)")
     ap.add_argument("--contact-solve", choices=CONTACT_SOLVES, default=None,
-                    help="env.contact_solve: blocks (default, by body blocks) or mjx (mjx.forward as is)")
+                    help="env.contact_solve, with --set env.backend=mjx: blocks (default, by body blocks) or mjx "
+                         "(mjx.forward as is)")
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="sets",
                     help="any config field by its dotted name, e.g. ppo.actor_lr=1e-3, repr.rl_latent=mean, "
                          "env.reset_controller=true, log.eval_episodes=4 (repeatable; applied last)")

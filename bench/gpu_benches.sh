@@ -44,7 +44,7 @@ g_graphs() {
 }
 g_solver() {
   for o in while fixed; do
-    run 100 python3 bench/train_throughput.py --variant trvae --set env.solver_loop=$o | tail -1
+    run 100 python3 bench/train_throughput.py --variant trvae --set env.backend=mjx --set env.solver_loop=$o | tail -1
   done
 }
 g_members() {

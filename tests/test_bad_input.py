@@ -34,6 +34,7 @@ def test_env_step_takes_lists_and_names_a_wrong_shape():
     (dict(repr={"log_sigma_min": 3.0}), "log_sigma_min"), (dict(agents=-3), "agents must be"),
     (dict(precision="fp16"), "precision must be 'fp32' or 'bf16'"),
     (dict(seeds_learner="pmap"), "seeds_learner must be 'vmap' or 'loop'"),
+    (dict(env={"contact_solve": "mjx"}), "does not use MJX: add --set env.backend=mjx"),
     (dict(seeds_learner="loop", num_seeds=2, devices=2, device_mode="members"), "one device at a time"),
     (dict(variant="trvae", env={"state_obs": "full"}), "env.state_obs='full'.*trvae"),
     (dict(ppo={"action_std_init": 0.5}), "ppo.action_std_init"), (dict(ppo={"action_std_init": -0.1}), "initial std"),

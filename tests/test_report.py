@@ -14,6 +14,7 @@ STEPS = 80_000  # env steps per iteration of the fake runs
 def _fake_run(tmp_path, variant="truestate", posterior=None, **over):
     """A 2-seed run at the paper's 2M-step budget: training returns -i and -2i at iteration i (seed 1
     misses the last), evals every 5th; ``posterior``: the posterior loss logged as posterior / i."""
+    over["env"] = {"backend": "mjx", **over.get("env", {})}  # the naming physics: no backend in the names
     cfg = config.make_config("paper", variant=variant, num_seeds=2, **over)
     d = tmp_path / "run"
     d.mkdir(parents=True)
@@ -43,14 +44,19 @@ def test_summaries_final_numbers_and_method_names(tmp_path):
 
 def test_a_budget_other_than_the_papers_is_its_own_method():
     """A 6M-step run is another experiment than the paper's 2M (Flock) or 1M (Leader) one: its
-    summaries must not join or replace the paper-budget row's; the paper budget spelled out is not."""
-    assert report.method_name(config.make_config("paper", variant="truestate", total_steps=6_000_000)) == \
+    summaries must not join or replace the paper-budget row's; the paper budget spelled out is not.
+    Names are relative to MJX's contacts (``report.NAMING_PHYSICS``), whatever training's default."""
+    mjx = {"env": {"backend": "mjx"}}
+    assert report.method_name(config.make_config("paper", variant="truestate", total_steps=6_000_000, **mjx)) == \
         "truestate[total_steps=6000000]"
-    assert report.method_name(config.make_config("paper", variant="truestate", total_steps=2_000_000)) == "truestate"
+    assert report.method_name(config.make_config("paper", variant="truestate", total_steps=2_000_000, **mjx)) == "truestate"
     leader = config.make_config("paper", variant="truestate", task="leader-follower", total_steps=2_000_000,
-                                env={"reset_controller": True})
+                                env={"reset_controller": True, "backend": "mjx"})
     assert report.method_name(leader) == "truestate[env.reset_controller=True,total_steps=2000000]"
-    assert report.method_name(config.make_config("paper", variant="truestate", task="leader-follower")) == "truestate"
+    assert report.method_name(config.make_config("paper", variant="truestate", task="leader-follower", **mjx)) == \
+        "truestate"
+    # training's default physics, the closed form, is named: a row's name never changes with a default
+    assert report.method_name(config.make_config("paper", variant="truestate")) == "truestate[env.backend=jax_contacts]"
 
 
 def test_table_row_against_the_paper(tmp_path):
@@ -160,6 +166,7 @@ def test_cell_figures_split_rows_from_ablations():
     figure beside the row it varies (the same variant's, with the most of its settings); a cell of
     ablations only keeps one figure."""
     def runs(seeds, variant="truestate", action="PID", **over):
+        over["env"] = {"backend": "mjx", **over.get("env", {})}  # the naming physics: no backend in the names
         cfg = config.make_config("paper", variant=variant, action=action, **over)
         return [{"cell": report.cell_name(cfg), "method": report.method_name(cfg), "seed": s,
                  "config": config.to_dict(cfg)} for s in range(seeds)]

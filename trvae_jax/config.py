@@ -155,10 +155,14 @@ class TrainConfig:
     num_seeds: int = 1
     total_steps: int = 0
     """Env steps per seed; 0 = the task's paper budget (flock 2M, leader-follower 1M)."""
-    env: EnvOptions = EnvOptions()
+    env: EnvOptions = EnvOptions(backend="jax_contacts")
     """The env's options (physics, render hold, observation noise, PID reset, MJX solver, ...):
     ``envs.maqc.options.EnvOptions``; the task, agents and action layer above, and the variant's
-    observation, complete them (``env_config``)."""
+    observation, complete them (``env_config``). Training's contacts are the closed form's
+    (``backend="jax_contacts"``): they pass the fixtures, agree with MJX's within the tolerances of
+    docs/physics.md, train the rows of docs/results.md to the same returns, and run faster;
+    ``--set env.backend=mjx`` gives MuJoCo MJX's, the env's own default (``EnvOptions``), which a
+    config read without a backend (``from_dict``: runs from before the switch) also keeps."""
     ppo: PPOConfig = PPOConfig()
     repr: ReprConfig = ReprConfig()
     ma2cl: MA2CLConfig = MA2CLConfig()
@@ -504,6 +508,9 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"init_policy must be the path of a policy export (or \"\"), got {cfg.init_policy!r}")
     if cfg.precision not in PRECISIONS:
         raise ConfigError(f"precision must be {' or '.join(map(repr, PRECISIONS))}, got {cfg.precision!r}")
+    if cfg.env.backend != "mjx" and cfg.env.contact_solve != EnvOptions.contact_solve:
+        raise ConfigError(f"env.contact_solve={cfg.env.contact_solve!r} picks how MJX solves contacts, and "
+                          f"env.backend={cfg.env.backend!r} does not use MJX: add --set env.backend=mjx")
     if cfg.seeds_learner not in SEEDS_LEARNERS:
         raise ConfigError(f"seeds_learner must be {' or '.join(map(repr, SEEDS_LEARNERS))}, got {cfg.seeds_learner!r}")
     if cfg.seeds_learner == "loop" and cfg.devices > 1 and cfg.device_mode == "members":

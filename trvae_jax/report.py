@@ -31,8 +31,12 @@ PAPER = {
                      "pixels": (-55.0, None)},
 }
 # Config fields that never make a method different (bookkeeping, budget, seeds, sizes of logs).
-_IGNORED = ("seed", "num_seeds", "total_steps", "preset", "memory_budget_gb", "devices", "device_mode", "log.", "task", "agents", "action",
-            "variant")
+_IGNORED = ("seed", "num_seeds", "total_steps", "preset", "memory_budget_gb", "devices", "device_mode", "seeds_learner",
+            "log.", "task", "agents", "action", "variant")
+# The physics that method names are relative to: MuJoCo MJX's contacts, what the rows before
+# training's switch to the closed form (config.TrainConfig.env) ran on. Fixed, so that a row's name
+# never changes with a default: a run on the closed form is ``...[env.backend=jax_contacts,...]``.
+NAMING_PHYSICS = {"env.backend": "mjx"}
 MAX_POINTS = 200
 FINAL_FRACTION = 0.1
 
@@ -54,7 +58,7 @@ def settings(cfg: config_lib.TrainConfig) -> list[str]:
     (A run stopped before its budget keeps its settings; the report marks it incomplete.)"""
     paper_cfg = config_lib.make_config("paper", variant=cfg.variant, task=cfg.task_name, agents=cfg.agents,
                                        action=cfg.action)
-    paper = _flat(config_lib.to_dict(paper_cfg))
+    paper = {**_flat(config_lib.to_dict(paper_cfg)), **NAMING_PHYSICS}
     ours = _flat(config_lib.to_dict(cfg))
     diff = [f"{k}={ours[k]}" for k in sorted(ours) if not k.startswith(_IGNORED) and ours[k] != paper.get(k)]
     if cfg.budget != paper_cfg.budget:
@@ -202,8 +206,9 @@ TABLE1_CELLS = tuple(f"{t}-{a}-n4" for t in ("flock", "leader_follower") for a i
 TABLE1_METHODS = (("MAPPO (TrueState)", "truestate"), ("MAPPO (pixels)", "pixels"), ("AE", "ae"),
                   ("beta-VAE", "vae"), ("MA-TRVAE", "trvae"), ("MAPPO + MA2CL", "ma2cl"), ("MAT", "mat"))
 FRESH = "env.reset_controller=True"  # fresh PID controllers: the setting that reproduces Table 1 (docs/results.md)
-# The physics a Table 1 entry may come from, in order of preference: MJX's contacts (the default),
-# then the closed-form ones (docs/physics.md), alone or with sleeping landmarks.
+# The physics a Table 1 entry may come from, in order of preference: MJX's contacts (the naming
+# physics, which the first rows ran on), then the closed form (training's default since the switch,
+# docs/physics.md), alone or with sleeping landmarks (a complete run before a partial one: table1_entry).
 CONTACTS = ((), ("env.backend=jax_contacts",), ("env.backend=jax_contacts", "env.sleeping_landmarks=True"))
 
 
@@ -214,8 +219,8 @@ def _method(variant: str, fields) -> str:
 
 def table1_candidates(cell: str, variant: str) -> list[list[str]]:
     """The methods that may fill the (cell, variant) entry of Table 1, in groups, preferred first:
-    in the PID cells fresh controllers before the original's carry-over; in each group MJX's
-    contacts before the closed-form ones."""
+    in the PID cells fresh controllers before the original's carry-over; in each group the order
+    of ``CONTACTS``."""
     settings = [(FRESH,), ()] if "-PID-" in cell else [()]
     return [[_method(variant, s + c) for c in CONTACTS] for s in settings]
 
@@ -248,7 +253,7 @@ def render_table1(summaries: list[dict]) -> str:
     """Markdown in Table 1's layout: a row of ours and a row of the paper's per cell, a column per
     method; ours is the training-episode return (last 10 %, seed mean ± std, seeds in brackets)
     of the paper-preset run, with fresh controllers in the PID cells (``table1_entry``: a complete run
-    before a partial one, MJX's contacts before the closed form's); "not run" where none exists."""
+    before a partial one, then the order of ``CONTACTS``); "not run" where none exists."""
     head = "| cell | | " + " | ".join(t for t, _ in TABLE1_METHODS) + " |"
     lines = [head, "| --- | --- | " + " | ".join("---:" for _ in TABLE1_METHODS) + " |"]
     for cell in TABLE1_CELLS:
