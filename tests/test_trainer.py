@@ -200,8 +200,9 @@ def test_checkpoint_errors(tiny_trainer, tmp_path):
         checkpoint.restore(str(tmp_path / "checkpoints" / "7"), r, cfg)
     path = checkpoint.save(str(tmp_path), r, cfg)
     other = _tiny(ppo={"num_envs": 2, "num_steps": 8, "ppo_epoch": 3, "num_mini_batch": 2})
-    with pytest.raises(checkpoint.CheckpointError, match="ppo.ppo_epoch: 2 in the checkpoint, 3 now"):
+    with pytest.raises(checkpoint.CheckpointError, match="ppo.ppo_epoch: 2 in the checkpoint, 3 now(.|\n)*--set NAME=VALUE"):
         checkpoint.restore(path, r, other)
+    checkpoint.restore(path, r, dataclasses.replace(cfg, seeds_learner="loop"))  # a layout, not another training
     for f in sorted((tmp_path / "checkpoints" / "0").rglob("*")):  # corrupt every data file
         if f.is_file() and f.stat().st_size > 0:
             f.write_bytes(b"\x00garbage" * 4)

@@ -27,8 +27,9 @@ from flax import serialization
 
 from trvae_jax import config as config_lib
 
-# Fields that may differ between a checkpoint and the run that resumes it.
-RESUMABLE_DIFFERENCES = ("total_steps", "log", "memory_budget_gb", "devices", "device_mode")
+# Fields that may differ between a checkpoint and the run that resumes it (how the same training
+# is laid out or logged, not what it computes).
+RESUMABLE_DIFFERENCES = ("total_steps", "log", "memory_budget_gb", "devices", "device_mode", "seeds_learner")
 
 
 class CheckpointError(RuntimeError):
@@ -135,7 +136,8 @@ def restore(path: str, template, cfg: config_lib.TrainConfig):
         pass
     diff = _flat_diff(written, config_lib.to_dict(cfg))
     if diff:
-        raise CheckpointError(f"checkpoint {path} was written by a different config:\n  " + "\n  ".join(diff))
+        raise CheckpointError(f"checkpoint {path} was written by a different config:\n  " + "\n  ".join(diff)
+                              + "\n(resume with the checkpoint's values, e.g. --set NAME=VALUE; its config.json has them all)")
     leaves, treedef = jax.tree.flatten(template)
     if meta.get("num_leaves") != len(leaves):
         raise CheckpointError(f"checkpoint {path} holds {meta.get('num_leaves')} arrays; this code's training state has "
