@@ -3,9 +3,10 @@
 #
 # Trains seed s of a row as its own one-seed program in runs/NAME-s<s> (bench/gpu_call.sh for each,
 # so each run dir resumes from runs/carry/NAME-s<s>.tgz or an earlier call's checkpoint, and comes
-# back as $OUT/NAME-s<s>.tgz). Why not --num-seeds: on an H100 at f5601da one 5-seed TRVAE program
-# took longer than five one-seed programs in a row (docs/benchmarks.md); the seeds after the first
-# load their compiled program from the XLA cache. A seed whose run is complete costs only its
+# back as $OUT/NAME-s<s>.tgz). Why not --num-seeds: on an H100 one 5-seed TRVAE program (19 min
+# extrapolated at f5601da) takes longer than five one-seed programs in a row (16 min of device time
+# at 370fa89; docs/benchmarks.md); the seeds after the first load their compiled program from the
+# XLA cache. A seed whose run is complete costs only its
 # start-up; the call stops starting seeds when fewer than 60 s are left before DEADLINE_S (seconds
 # of this script), and a seed cut by the deadline stops cleanly with a checkpoint that the next
 # call resumes. The device tool returns at most 8 files: 7 seeds and the compilation cache.
