@@ -58,7 +58,7 @@ def bench(variant, pairs, n, steps=20, repeats=3, precision="fp32", seeds=1, see
     per_seed = jax.custom_batching.sequential_vmap(one_step) if seeds_learner == "loop" else one_step
     step_all = one_step if seeds == 1 else jax.vmap(per_seed, in_axes=(0, 0, 0, 0, None))
 
-    def run(params, opt_state, key):
+    def run(params, opt_state, key, batch):  # the batch an argument: a closed-over one is folded as a constant
         def step(carry, k):
             p, o, loss = step_all(*carry, batch, phi_old, k)
             return (p, o), loss
@@ -68,14 +68,14 @@ def bench(variant, pairs, n, steps=20, repeats=3, precision="fp32", seeds=1, see
     init_opt = opt.init if seeds == 1 else jax.vmap(opt.init)
     f = jax.jit(run)
     t0 = time.perf_counter()
-    c = f.lower(params, init_opt(params), jax.random.PRNGKey(1)).compile()
+    c = f.lower(params, init_opt(params), jax.random.PRNGKey(1), batch).compile()
     comp = time.perf_counter() - t0
-    out = c(params, init_opt(params), jax.random.PRNGKey(1))
+    out = c(params, init_opt(params), jax.random.PRNGKey(1), batch)
     jax.block_until_ready(out)
     ts = []
     for r in range(repeats):
         t0 = time.perf_counter()
-        out = c(params, init_opt(params), jax.random.PRNGKey(2 + r))
+        out = c(params, init_opt(params), jax.random.PRNGKey(2 + r), batch)
         jax.block_until_ready(out)
         ts.append(time.perf_counter() - t0)
     dt = sorted(ts)[len(ts) // 2]
