@@ -353,7 +353,7 @@ def plot_cells(summaries: list[dict], out_dir: str) -> list[str]:
         fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=7, frameon=False)
         fig.tight_layout(rect=(0, 0.04 * ((len(labels) + 1) // 2) + 0.02, 1, 1))
         path = os.path.join(out_dir, f"results_{cell}{suffix}.png")
-        fig.savefig(path, dpi=90)
+        fig.savefig(path, dpi=90, bbox_inches="tight")  # long method names: the legend may be wider than the axes
         plt.close(fig)
         paths.append(path)
     return paths
