@@ -183,8 +183,8 @@ def make_train(cfg: TrainConfig) -> Trainer:
         """One iteration's update of one seed: ``ppo_epoch`` x ``num_mini_batch`` PPO steps (each
         followed by the auxiliary task's step on the whole rollout), then the posterior drift and
         the encoder-gradient diagnostic. ``data``: the rollout's minibatch fields, [T*E, ...].
-        Everything it reads is an argument, the seed's traced hyperparameters too (its model and
-        optimiser are rebuilt from ``hyper`` at trace time), so that with
+        Every array it reads is an argument, the seed's traced hyperparameters too (its model and
+        optimiser are rebuilt from ``hyper`` at trace time; what it closes over is static), so that with
         ``cfg.seeds_learner == "loop"`` a vmap over seeds can run it one seed after another."""
         cfg_m = with_values(cfg, hyper)
         model = make_model(cfg_m, env.action_size)
