@@ -28,6 +28,10 @@ def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
     ap.add_argument("--preset", default="paper", help=f"named defaults: {', '.join(PRESETS)}")
     ap.add_argument("--num-seeds", type=int, default=1, help="seeds trained in one program (vmapped)")
     ap.add_argument("--seed", type=int, default=0, help="seed s uses PRNGKey(seed + s)")
+    ap.add_argument("--seeds", default=None, metavar="S1,S2,...",
+                    help="one-seed runs one after another in this process, compiled once: one run dir each, "
+                         "--run-dir with {seed} in it (runs/flock-s{seed}); --time-limit is theirs together, "
+                         "--resume continues those with a checkpoint and starts the others")
     ap.add_argument("--total-steps", type=int, default=None, help="env steps per seed (default: the preset's / the task's)")
     ap.add_argument("--num-envs", type=int, default=None, help="parallel envs per seed (E)")
     ap.add_argument("--num-steps", type=int, default=None, help="rollout length per iteration (T)")
@@ -80,6 +84,18 @@ def main(argv=None) -> int:
 
     if args.resume and not args.run_dir:
         ap.error("--resume needs --run-dir")
+    seeds = None
+    if args.seeds is not None:
+        try:
+            seeds = [int(x) for x in args.seeds.replace(" ", ",").split(",") if x.strip()]
+        except ValueError:
+            ap.error(f"--seeds takes comma-separated integers, got {args.seeds!r}")
+        if not args.run_dir or "{seed}" not in args.run_dir:
+            ap.error("--seeds needs --run-dir with {seed} in it, e.g. --run-dir runs/flock-pid-s{seed}")
+        if args.num_seeds != 1 or args.grid or args.devices not in (None, "1"):
+            ap.error("--seeds trains one-seed runs on one device: it excludes --num-seeds, --grid and --devices")
+        if args.seed != 0:
+            ap.error("--seeds names every seed: leave out --seed")
     if args.resume and args.overwrite:
         ap.error("--resume continues the run in --run-dir and --overwrite replaces it: choose one")
     ppo = {k: v for k, v in dict(num_envs=args.num_envs, num_steps=args.num_steps, ppo_epoch=args.ppo_epoch,
@@ -131,10 +147,23 @@ def main(argv=None) -> int:
         from trvae_jax.sweep import parse_grid
 
         sweep = parse_grid(args.grid) if args.grid else None
-        summary = run(cfg, args.run_dir, resume=args.resume, overwrite=args.overwrite, sweep=sweep)
+        if seeds is not None:
+            from trvae_jax.run import run_seeds
+
+            summaries = run_seeds(cfg, seeds, args.run_dir, resume=args.resume, overwrite=args.overwrite)
+        else:
+            summary = run(cfg, args.run_dir, resume=args.resume, overwrite=args.overwrite, sweep=sweep)
     except (ConfigError, checkpoint.CheckpointError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if seeds is not None:
+        for s in summaries:
+            if s.get("not_started"):
+                print(f"{s['run_dir']}: not started (time limit)")
+            elif not s.get("complete"):
+                print(f"{s['run_dir']}: final episode return {s.get('last_return', float('nan')):.3f}"
+                      + (f"; deterministic eval {s['eval_return']}" if s.get("eval_return") else ""))
+        return 0
     if summary.get("complete"):
         return 0
     for p in summary.get("points", []):

@@ -1,28 +1,42 @@
 #!/usr/bin/env bash
-# Seeds one after another in one GPU call: bash bench/gpu_seeds.sh NAME DEADLINE_S "SEEDS" [train.py args]
+# Seeds one after another in one process: bash bench/gpu_seeds.sh NAME DEADLINE_S "SEEDS" [train.py args]
 #
-# Trains seed s of a row as its own one-seed program in runs/NAME-s<s> (bench/gpu_call.sh for each,
-# so each run dir resumes from runs/carry/NAME-s<s>.tgz or an earlier call's checkpoint, and comes
-# back as $OUT/NAME-s<s>.tgz). Why not --num-seeds: on an H100 one 5-seed TRVAE program (19 min
-# extrapolated at f5601da) takes longer than five one-seed programs in a row (16 min of device time
-# at 370fa89; docs/benchmarks.md); the seeds after the first load their compiled program from the
-# XLA cache. A seed whose run is complete costs only its
-# start-up; the call stops starting seeds when fewer than 60 s are left before DEADLINE_S (seconds
-# of this script), and a seed cut by the deadline stops cleanly with a checkpoint that the next
-# call resumes. The device tool returns at most 8 files: 7 seeds and the compilation cache.
-# The wheels are installed once and the XLA cache is packed once, after the last seed, not per
-# seed (bench/gpu_lib.sh; NO_CACHE_PACK of bench/gpu_call.sh); the cache is packed only when there
-# is time left for it: a call cut by the device tool's limit still returns each finished seed.
+# Trains seed s of a row as its own one-seed run in runs/NAME-s<s> (`train.py --seeds`: the seeds
+# after the first reuse the first's compiled chunk, so they skip the start-up, trace and compile).
+# Why one-seed programs and not --num-seeds: on an H100 one 5-seed TRVAE program (19 min
+# extrapolated at f5601da) takes longer than five one-seed programs in a row (16 min of device
+# time at 370fa89; docs/benchmarks.md). Each run dir resumes from runs/carry/NAME-s<s>.tgz (or
+# .tgz.part-*) or from an earlier call's checkpoint on the same machine; a complete one costs
+# nothing. The process stops cleanly with a checkpoint DEADLINE_S seconds after this script began
+# (seeds not begun with 30 s left are not started); each seed's run dir comes back as
+# $OUT/NAME-s<s>.tgz, the XLA cache (once, at the end, when there is time) as jax-cache-gpu.tgz.
+# The device tool returns at most 8 files: 7 seeds and the cache. The wheels are installed once
+# per call (bench/gpu_lib.sh); set NO_CACHE_PACK=1 when a caller packs the cache itself.
 set -u
 . bench/gpu_lib.sh
 name=$1 deadline=$2 seeds=$3; shift 3
 install_wheels || exit 1
+export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
+[ -s .commit ] && export TRVAE_JAX_COMMIT=$(cat .commit)  # the copied tree's commit (bench/gpu_call.sh)
+unpack_cache
 for s in $seeds; do
-  left=$((deadline - SECONDS))
-  [ "$left" -ge 60 ] || { echo "seed $s not started: ${left} s left"; continue; }
-  echo "== seed $s (${left} s left)"
-  NO_CACHE_PACK=1 bash bench/gpu_call.sh "$name-s$s" "$left" --seed "$s" "$@" 2>&1 | grep -v warp | tail -25
+  dir=runs/$name-s$s
+  [ -d "$dir/checkpoints" ] && continue
+  if [ -f "runs/carry/$name-s$s.tgz" ]; then tar xzf "runs/carry/$name-s$s.tgz" -C runs || exit 1
+  elif ls runs/carry/"$name-s$s".tgz.part-* >/dev/null 2>&1; then cat runs/carry/"$name-s$s".tgz.part-* | tar xz -C runs || exit 1; fi
 done
-if [ -z "${NO_CACHE_PACK:-}" ] && [ -n "${OUT:-}" ] && [ $((deadline - SECONDS)) -ge 10 ]; then
-  pack_cache "$OUT"
+left=$((deadline - SECONDS))
+echo "commit ${TRVAE_JAX_COMMIT:-unstamped}; $(nvidia-smi --query-gpu=name --format=csv,noheader | head -1); seeds $seeds of $name, ${left} s left"
+python3 train.py "$@" --seeds "${seeds// /,}" --run-dir "runs/$name-s{seed}" --resume --time-limit "$left" \
+  --set log.keep_checkpoints=1
+rc=$?
+if [ -n "${OUT:-}" ]; then
+  for s in $seeds; do
+    [ -d "runs/$name-s$s" ] || continue
+    tar czf "$OUT/$name-s$s.tgz" -C runs "$name-s$s" && split_large "$OUT/$name-s$s.tgz"
+  done
+  [ -z "${NO_CACHE_PACK:-}" ] && [ $((deadline - SECONDS)) -ge 10 ] && pack_cache "$OUT"
+  ls -la "$OUT"
 fi
+exit $rc

@@ -9,6 +9,7 @@ writes those files once per point, in the point's own directory; the checkpoints
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -140,14 +141,22 @@ def _compile_timed(fn, *args):
     return fn.lower(*args).compile(), time.perf_counter() - t0
 
 
+def _program_key(cfg: config_lib.TrainConfig) -> config_lib.TrainConfig:
+    """``cfg`` without the fields its compiled program does not depend on (the seed, the time limit):
+    runs whose keys are equal can share one ``Trainer``."""
+    return dataclasses.replace(cfg, seed=0, log=dataclasses.replace(cfg.log, time_limit_s=0.0))
+
+
 def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = False, quiet: bool = False,
-        overwrite: bool = False, sweep: sweep_lib.Sweep | None = None) -> dict:
+        overwrite: bool = False, sweep: sweep_lib.Sweep | None = None, trainer=None) -> dict:
     """Train ``cfg``; returns a summary dict (final metrics, eval returns, timings).
 
     With ``sweep``, every point of its grid x ``cfg.num_seeds`` seeds trains in the one program,
     and each point writes its own run directory under ``run_dir`` (``trvae_jax.sweep``).
     A run directory that already holds a run is refused unless ``resume`` (continue it from its
     newest checkpoint) or ``overwrite`` (delete it first) says what to do with it.
+    ``trainer``: the ``Trainer`` of an earlier run of the same program (``run_seeds``), whose
+    compiled chunk and evaluation this run reuses; by default the run builds its own.
     """
     main = parallel.is_main()  # of several processes, only process 0 prints and writes (parallel.py)
     say = (lambda *a: None) if quiet or not main else (lambda *a: print(*a, flush=True))
@@ -196,7 +205,11 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
         + (f"{jax.devices()[0].device_kind}" if cfg.devices == 1 else
            f"{cfg.devices} x {jax.devices()[0].device_kind} ({cfg.device_mode} parallel"
            + (f", {jax.process_count()} processes)" if parallel.multi_process() else ")")))
-    trainer = make_train(prog)
+    reused = trainer is not None  # its chunk and evaluation are compiled already: no trace, no compile
+    if trainer is None:
+        trainer = make_train(prog)
+    elif _program_key(trainer.cfg) != _program_key(prog):
+        raise ValueError("run(trainer=...): the trainer was built for another program than this config's")
     # Every point trains the same seeds (common random numbers across the grid).
     runner = trainer.init_seeds(jnp.tile(seed_keys(cfg), (len(points), 1)), starts)
     if starts is not None:
@@ -234,8 +247,9 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
                 "train_s": 0.0, "iterations": start_it, "runner": runner, "complete": True}
     boards = [_Board(p.dir, cfg.log.tensorboard and main) for p in points]
     eval_keys = parallel.replicate(jnp.tile(jax.random.split(jax.random.PRNGKey(cfg.seed + 10_000), k), (len(points), 1)), prog)
-    say(f"compiling the training chunk ({per_chunk} iterations; on a CPU this takes a minute or more)"
-        + (" and the evaluation beside it" if cfg.log.eval_every else "") + " ...")
+    if not reused:
+        say(f"compiling the training chunk ({per_chunk} iterations; on a CPU this takes a minute or more)"
+            + (" and the evaluation beside it" if cfg.log.eval_every else "") + " ...")
     t0 = time.perf_counter()
     # The evaluation compiles in a second thread while the chunk compiles (XLA releases the GIL),
     # so that a fresh machine's first evaluation does not wait for a compile of its own.
@@ -245,7 +259,8 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
         compile_s = time.perf_counter() - t0
         evaluate, eval_compile_s = eval_future.result() if eval_future else (None, 0.0)
     both_s = time.perf_counter() - t0
-    say(f"compiled the training chunk ({per_chunk} iterations) in {compile_s:.1f} s"
+    say(f"the training chunk and evaluation of the run before, reused ({both_s:.1f} s)" if reused else
+        f"compiled the training chunk ({per_chunk} iterations) in {compile_s:.1f} s"
         + (f", the evaluation in {eval_compile_s:.1f} s beside it ({both_s:.1f} s for both)" if evaluate else ""))
 
     summary: dict = {"compile_s": compile_s, "eval_compile_s": eval_compile_s, "compile_both_s": both_s, "run_dir": run_dir}
@@ -342,7 +357,7 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
     for board in boards:
         board.close()
     summary.update(last=last, last_return=last_return, eval_return=None if eval_ret is None else eval_ret.tolist(),
-                   train_s=time.perf_counter() - wall0, iterations=it, runner=runner, stopped=stopped)
+                   train_s=time.perf_counter() - wall0, iterations=it, runner=runner, trainer=trainer, stopped=stopped)
     if sweep:
         summary["points"] = [{"run_dir": p.dir, "last_return": r,
                               "eval_return": None if eval_ret is None else eval_ret[p.members].tolist()}
@@ -350,3 +365,60 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
     if chunk_times and not stopped:
         say(f"done: {it} iterations in {summary['train_s']:.1f} s after {compile_s:.1f} s compile; run dir {run_dir}")
     return summary
+
+
+MIN_SEED_S = 30.0
+"""``run_seeds`` starts a seed only with this many seconds of its time limit left: a seed after the
+first costs no compile, so this is its start-up and one chunk, with room to spare."""
+
+
+def run_seeds(cfg: config_lib.TrainConfig, seeds: list[int], run_dir: str, resume: bool = False,
+              overwrite: bool = False, quiet: bool = False) -> list[dict]:
+    """Train ``seeds`` one after another in this process, each as a one-seed run of ``cfg`` in its own
+    directory ``run_dir.format(seed=s)``; returns their summaries, in order.
+
+    Why: a one-seed program is the fastest per seed on one GPU (docs/benchmarks.md), and in one
+    process the seeds after the first reuse its trainer, compiled chunk and evaluation, so they
+    skip the interpreter's start-up, the trace and the compile. Each seed's metrics are those of
+    the same seed trained alone. Every directory is checked before any seed trains: one that holds
+    a run is refused unless ``resume`` (then it continues from its checkpoint, or is skipped when
+    complete, and a directory without one starts fresh) or ``overwrite``.
+    ``cfg.log.time_limit_s`` is the time limit of all the seeds together: each seed stops cleanly
+    with a checkpoint when it runs out, and the seeds not begun with ``MIN_SEED_S`` left are not
+    started (their summaries say ``"not_started": True``).
+    """
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise config_lib.ConfigError(f"seeds must be distinct and at least one, got {list(seeds)}")
+    if cfg.num_seeds != 1:
+        raise config_lib.ConfigError(f"seeds one after another are one-seed runs each; got num_seeds={cfg.num_seeds}")
+    if "{seed}" not in run_dir:
+        raise config_lib.ConfigError(f"--run-dir for several seeds must hold {{seed}}, e.g. runs/flock-s{{seed}}; got {run_dir}")
+    dirs = [run_dir.format(seed=s) for s in seeds]
+    config_lib.validate(cfg)
+    fresh = []
+    for d in dirs:
+        if os.path.exists(d) and not os.path.isdir(d):
+            raise config_lib.ConfigError(f"--run-dir {d} is a file, not a directory")
+        has_ckpt = ckpt.latest(d) is not None if os.path.isdir(os.path.join(d, "checkpoints")) else False
+        taken = os.path.isdir(d) and any(os.path.exists(os.path.join(d, n)) for n in _RUN_FILES)
+        if taken and not (resume and has_ckpt) and not overwrite:
+            raise config_lib.ConfigError(f"{d} already holds a run" + (" without a checkpoint to resume" if resume else "")
+                                         + ": pass --resume to continue it, --overwrite to replace it, or another --run-dir")
+        fresh.append(not (resume and has_ckpt))
+    t0 = time.perf_counter()
+    limit = cfg.log.time_limit_s
+    trainer, out = None, []
+    for s, d, new in zip(seeds, dirs, fresh):
+        left = limit - (time.perf_counter() - t0) if limit else 0.0
+        if limit and left < MIN_SEED_S:
+            if not quiet:
+                print(f"seed {s} not started: {left:.0f} s of log.time_limit_s={limit:g} left", flush=True)
+            out.append({"run_dir": d, "seed": s, "not_started": True})
+            continue
+        seed_cfg = dataclasses.replace(cfg, seed=s, log=dataclasses.replace(cfg.log, time_limit_s=max(left, 0.0)))
+        if not quiet:
+            print(f"== seed {s}: {d}" + (f" ({left:.0f} s left)" if limit else ""), flush=True)
+        summary = run(seed_cfg, d, resume=not new, overwrite=overwrite and new, quiet=quiet, trainer=trainer)
+        trainer = summary.get("trainer", trainer)
+        out.append({**summary, "seed": s})
+    return out
