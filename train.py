@@ -24,14 +24,16 @@ def parse(argv=None) -> tuple[argparse.Namespace, argparse.ArgumentParser]:
     ap.add_argument("--agents", type=int, default=4, help="number of drones (agent 0 is the leader)")
     ap.add_argument("--action", default="PID", help="action layer: PID, DYN or RPM (the paper's cells), or ONE_D_PID, ONE_D_DYN, "
                     "ONE_D_RPM (one value per drone, the same for its four motors: the original MA2CL configs' default)")
-    ap.add_argument("--variant", default="trvae", help=f"representation: {', '.join(variants.names())}")
+    ap.add_argument("--variant", default="trvae", help=f"representation: {', '.join(variants.names())}; several "
+                    "(pixels,ae,vae) train one after another as with --seeds, --run-dir holding {variant}")
     ap.add_argument("--preset", default="paper", help=f"named defaults: {', '.join(PRESETS)}")
     ap.add_argument("--num-seeds", type=int, default=1, help="seeds trained in one program (vmapped)")
     ap.add_argument("--seed", type=int, default=0, help="seed s uses PRNGKey(seed + s)")
     ap.add_argument("--seeds", default=None, metavar="S1,S2,...",
-                    help="one-seed runs one after another in this process, compiled once: one run dir each, "
-                         "--run-dir with {seed} in it (runs/flock-s{seed}); --time-limit is theirs together, "
-                         "--resume continues those with a checkpoint and starts the others")
+                    help="one-seed runs one after another in this process, each program compiled once: one run dir "
+                         "each, --run-dir with {seed} in it (runs/flock-s{seed}); with several --variant's, seed by "
+                         "seed (every variant's seed 2, then seed 3); --time-limit is theirs together, --resume "
+                         "continues those with a checkpoint and starts the others")
     ap.add_argument("--total-steps", type=int, default=None, help="env steps per seed (default: the preset's / the task's)")
     ap.add_argument("--num-envs", type=int, default=None, help="parallel envs per seed (E)")
     ap.add_argument("--num-steps", type=int, default=None, help="rollout length per iteration (T)")
@@ -84,17 +86,22 @@ def main(argv=None) -> int:
 
     if args.resume and not args.run_dir:
         ap.error("--resume needs --run-dir")
+    variant_list = [v.strip() for v in args.variant.split(",") if v.strip()]
     seeds = None
-    if args.seeds is not None:
+    if args.seeds is not None or len(variant_list) > 1:
         try:
-            seeds = [int(x) for x in args.seeds.replace(" ", ",").split(",") if x.strip()]
+            seeds = [int(x) for x in (args.seeds or str(args.seed)).replace(" ", ",").split(",") if x.strip()]
         except ValueError:
             ap.error(f"--seeds takes comma-separated integers, got {args.seeds!r}")
-        if not args.run_dir or "{seed}" not in args.run_dir:
-            ap.error("--seeds needs --run-dir with {seed} in it, e.g. --run-dir runs/flock-pid-s{seed}")
+        if not seeds or len(set(seeds)) != len(seeds) or len(set(variant_list)) != len(variant_list):
+            ap.error(f"--seeds and --variant list distinct values, got {args.seeds!r} and {args.variant!r}")
+        need = [f for f, many in (("{variant}", len(variant_list) > 1), ("{seed}", len(seeds) > 1)) if many]
+        if not args.run_dir or not all(f in args.run_dir for f in need):
+            ap.error(f"several runs in turn need --run-dir with {' and '.join(need)} in it, "
+                     f"e.g. --run-dir 'runs/flock-pid-{'-s'.join(need)}'")
         if args.num_seeds != 1 or args.grid or args.devices not in (None, "1"):
-            ap.error("--seeds trains one-seed runs on one device: it excludes --num-seeds, --grid and --devices")
-        if args.seed != 0:
+            ap.error("runs in turn are one-seed runs on one device: they exclude --num-seeds, --grid and --devices")
+        if args.seeds is not None and args.seed != 0:
             ap.error("--seeds names every seed: leave out --seed")
     if args.resume and args.overwrite:
         ap.error("--resume continues the run in --run-dir and --overwrite replaces it: choose one")
@@ -142,16 +149,21 @@ def main(argv=None) -> int:
     if args.precision is not None:
         over["precision"] = args.precision
     try:
-        cfg = make_config(args.preset, **merge(over, parse_sets(args.sets)))
-        from trvae_jax.run import run
-        from trvae_jax.sweep import parse_grid
-
-        sweep = parse_grid(args.grid) if args.grid else None
         if seeds is not None:
-            from trvae_jax.run import run_seeds
+            import dataclasses
 
-            summaries = run_seeds(cfg, seeds, args.run_dir, resume=args.resume, overwrite=args.overwrite)
+            from trvae_jax.run import run_in_turn
+
+            by_variant = {v: make_config(args.preset, **merge({**over, "variant": v}, parse_sets(args.sets)))
+                          for v in variant_list}
+            cfgs = [dataclasses.replace(by_variant[v], seed=s) for s in seeds for v in variant_list]
+            summaries = run_in_turn(cfgs, args.run_dir, resume=args.resume, overwrite=args.overwrite)
         else:
+            from trvae_jax.run import run
+            from trvae_jax.sweep import parse_grid
+
+            cfg = make_config(args.preset, **merge(over, parse_sets(args.sets)))
+            sweep = parse_grid(args.grid) if args.grid else None
             summary = run(cfg, args.run_dir, resume=args.resume, overwrite=args.overwrite, sweep=sweep)
     except (ConfigError, checkpoint.CheckpointError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

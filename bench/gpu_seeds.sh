@@ -3,6 +3,8 @@
 #
 # Trains seed s of a row as its own one-seed run in runs/NAME-s<s> (`train.py --seeds`: the seeds
 # after the first reuse the first's compiled chunk, so they skip the start-up, trace and compile).
+# With VARIANTS="pixels ae vae" and {variant} in NAME (flock-pid-{variant}-reset), several rows
+# train seed by seed in the one process: every variant's first seed, then every variant's second.
 # Why one-seed programs and not --num-seeds: on an H100 one 5-seed TRVAE program (19 min
 # extrapolated at f5601da) takes longer than five one-seed programs in a row (16 min of device
 # time at 370fa89; docs/benchmarks.md). Each run dir resumes from runs/carry/NAME-s<s>.tgz (or
@@ -20,21 +22,25 @@ export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUF
 export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
 [ -s .commit ] && export TRVAE_JAX_COMMIT=$(cat .commit)  # the copied tree's commit (bench/gpu_call.sh)
 unpack_cache
-for s in $seeds; do
-  dir=runs/$name-s$s
+variants=${VARIANTS:-}
+names=()
+for s in $seeds; do for v in ${variants:-_}; do names+=("${name//\{variant\}/$v}-s$s"); done; done
+for n in "${names[@]}"; do
+  dir=runs/$n
   [ -d "$dir/checkpoints" ] && continue
-  if [ -f "runs/carry/$name-s$s.tgz" ]; then tar xzf "runs/carry/$name-s$s.tgz" -C runs || exit 1
-  elif ls runs/carry/"$name-s$s".tgz.part-* >/dev/null 2>&1; then cat runs/carry/"$name-s$s".tgz.part-* | tar xz -C runs || exit 1; fi
+  if [ -f "runs/carry/$n.tgz" ]; then tar xzf "runs/carry/$n.tgz" -C runs || exit 1
+  elif ls runs/carry/"$n".tgz.part-* >/dev/null 2>&1; then cat runs/carry/"$n".tgz.part-* | tar xz -C runs || exit 1; fi
 done
 left=$((deadline - SECONDS))
-echo "commit ${TRVAE_JAX_COMMIT:-unstamped}; $(nvidia-smi --query-gpu=name --format=csv,noheader | head -1); seeds $seeds of $name, ${left} s left"
-python3 train.py "$@" --seeds "${seeds// /,}" --run-dir "runs/$name-s{seed}" --resume --time-limit "$left" \
+echo "commit ${TRVAE_JAX_COMMIT:-unstamped}; $(nvidia-smi --query-gpu=name --format=csv,noheader | head -1); seeds $seeds of $name${variants:+ ($variants)}, ${left} s left"
+vflag=(); [ -n "$variants" ] && vflag=(--variant "${variants// /,}")
+python3 train.py "$@" "${vflag[@]}" --seeds "${seeds// /,}" --run-dir "runs/$name-s{seed}" --resume --time-limit "$left" \
   --set log.keep_checkpoints=1
 rc=$?
 if [ -n "${OUT:-}" ]; then
-  for s in $seeds; do
-    [ -d "runs/$name-s$s" ] || continue
-    tar czf "$OUT/$name-s$s.tgz" -C runs "$name-s$s" && split_large "$OUT/$name-s$s.tgz"
+  for n in "${names[@]}"; do
+    [ -d "runs/$n" ] || continue
+    tar czf "$OUT/$n.tgz" -C runs "$n" && split_large "$OUT/$n.tgz"
   done
   [ -z "${NO_CACHE_PACK:-}" ] && [ $((deadline - SECONDS)) -ge 10 ] && pack_cache "$OUT"
   ls -la "$OUT"

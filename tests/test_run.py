@@ -2,6 +2,7 @@
 continues the same history (no duplicated rows, wall-clock carried), a finished run stays
 finished, a rejected resume leaves the run as it was."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -9,7 +10,7 @@ import shutil
 import pytest
 
 from trvae_jax import checkpoint, config
-from trvae_jax.run import run, run_seeds
+from trvae_jax.run import run, run_in_turn
 
 
 def _cfg(**kw):
@@ -113,29 +114,35 @@ def test_a_run_resumed_on_another_tree_keeps_every_commit_it_ran_on(tmp_path, mo
     assert report.summarize_run(d)[0]["commit"] == "ddddddd"
 
 
-def test_seeds_in_turn_reuse_one_compiled_program_and_match_each_seed_alone(tmp_path):
-    """train.py --seeds: each seed's history is that of the seed trained alone (the reused chunk
-    carries nothing from the seed before), the seeds differ, the second seed reuses the first's
-    trainer, and every directory is checked before any seed trains."""
-    pattern = str(tmp_path / "row-s{seed}")
+def _in_turn(seeds, pattern, variants=("truestate",), **kw):
+    return run_in_turn([dataclasses.replace(_cfg(variant=v), seed=s) for s in seeds for v in variants], pattern,
+                       quiet=True, **kw)
+
+
+def test_runs_in_turn_reuse_their_program_and_match_each_run_alone(tmp_path):
+    """train.py --seeds (and several --variant's): each run's history is that of the run trained
+    alone (a reused chunk carries nothing from the run before), the seeds differ, a run reuses the
+    trainer of its own program only, and every directory is checked before anything trains."""
+    pattern = str(tmp_path / "row-{variant}-s{seed}")
     alone = str(tmp_path / "alone")
     run(_cfg(seed=1), alone, quiet=True)
-    out = run_seeds(_cfg(), [0, 1], pattern, quiet=True)
-    assert [s["run_dir"] for s in out] == [pattern.format(seed=0), pattern.format(seed=1)]
-    assert out[1]["trainer"] is out[0]["trainer"]
+    out = _in_turn([0, 1], pattern, variants=("truestate", "pixels"))
+    assert [s["run_dir"] for s in out] == [pattern.format(variant=v, seed=s) for s in (0, 1) for v in ("truestate", "pixels")]
+    assert out[2]["trainer"] is out[0]["trainer"] and out[3]["trainer"] is out[1]["trainer"]
+    assert out[1]["trainer"] is not out[0]["trainer"]
     strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_s" and not k.startswith("perf/")} for r in rows]  # noqa: E731
-    assert strip(_rows(pattern.format(seed=1))) == strip(_rows(alone))
-    assert strip(_rows(pattern.format(seed=0))) != strip(_rows(alone))
+    assert strip(_rows(pattern.format(variant="truestate", seed=1))) == strip(_rows(alone))
+    assert strip(_rows(pattern.format(variant="truestate", seed=0))) != strip(_rows(alone))
     # seed 2 is new, seed 0 is taken: without --resume nothing trains, not even seed 2
     with pytest.raises(config.ConfigError, match="already holds a run"):
-        run_seeds(_cfg(), [2, 0], pattern, quiet=True)
-    assert not os.path.exists(pattern.format(seed=2))
-    # with it, the complete seed costs nothing and the new one starts fresh
-    out = run_seeds(_cfg(), [0, 2], pattern, resume=True, quiet=True)
-    assert out[0]["complete"] and [r["iteration"] for r in _rows(pattern.format(seed=2))] == [1, 2, 3, 4]
-    # a time limit too short for one seed's start-up starts none
-    out = run_seeds(_cfg(log={"iters_per_chunk": 2, "eval_every": 0, "eval_episodes": 1, "time_limit_s": 5.0}),
-                    [3], pattern, quiet=True)
-    assert out[0]["not_started"] and not os.path.exists(pattern.format(seed=3))
-    with pytest.raises(config.ConfigError, match=r"\{seed\}"):
-        run_seeds(_cfg(), [4], str(tmp_path / "no-placeholder"), quiet=True)
+        _in_turn([2, 0], pattern)
+    assert not os.path.exists(pattern.format(variant="truestate", seed=2))
+    # with it, the complete run costs nothing and the new one starts fresh
+    out = _in_turn([0, 2], pattern, resume=True)
+    assert out[0]["complete"] and [r["iteration"] for r in _rows(pattern.format(variant="truestate", seed=2))] == [1, 2, 3, 4]
+    # a time limit too short for one run's start-up starts none
+    short = _cfg(seed=3, log={"iters_per_chunk": 2, "eval_every": 0, "eval_episodes": 1, "time_limit_s": 5.0})
+    out = run_in_turn([short], pattern, quiet=True)
+    assert out[0]["not_started"] and not os.path.exists(pattern.format(variant="truestate", seed=3))
+    with pytest.raises(config.ConfigError, match=r"\{variant\}"):
+        _in_turn([4], str(tmp_path / "s{seed}"), variants=("truestate", "pixels"))

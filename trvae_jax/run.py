@@ -155,7 +155,7 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
     and each point writes its own run directory under ``run_dir`` (``trvae_jax.sweep``).
     A run directory that already holds a run is refused unless ``resume`` (continue it from its
     newest checkpoint) or ``overwrite`` (delete it first) says what to do with it.
-    ``trainer``: the ``Trainer`` of an earlier run of the same program (``run_seeds``), whose
+    ``trainer``: the ``Trainer`` of an earlier run of the same program (``run_in_turn``), whose
     compiled chunk and evaluation this run reuses; by default the run builds its own.
     """
     main = parallel.is_main()  # of several processes, only process 0 prints and writes (parallel.py)
@@ -367,58 +367,66 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
     return summary
 
 
-MIN_SEED_S = 30.0
-"""``run_seeds`` starts a seed only with this many seconds of its time limit left: a seed after the
-first costs no compile, so this is its start-up and one chunk, with room to spare."""
+MIN_RUN_S = 30.0
+"""``run_in_turn`` starts a run only with this many seconds of the time limit left: a run after the
+first of its program costs no compile, so this is its start-up and one chunk, with room to spare."""
 
 
-def run_seeds(cfg: config_lib.TrainConfig, seeds: list[int], run_dir: str, resume: bool = False,
-              overwrite: bool = False, quiet: bool = False) -> list[dict]:
-    """Train ``seeds`` one after another in this process, each as a one-seed run of ``cfg`` in its own
-    directory ``run_dir.format(seed=s)``; returns their summaries, in order.
+def run_in_turn(cfgs: list[config_lib.TrainConfig], run_dir: str, resume: bool = False, overwrite: bool = False,
+                quiet: bool = False) -> list[dict]:
+    """Train the one-seed runs ``cfgs`` one after another in this process, in order, each in its own
+    directory ``run_dir.format(seed=cfg.seed, variant=cfg.variant)``; returns their summaries.
 
     Why: a one-seed program is the fastest per seed on one GPU (docs/benchmarks.md), and in one
-    process the seeds after the first reuse its trainer, compiled chunk and evaluation, so they
-    skip the interpreter's start-up, the trace and the compile. Each seed's metrics are those of
-    the same seed trained alone. Every directory is checked before any seed trains: one that holds
-    a run is refused unless ``resume`` (then it continues from its checkpoint, or is skipped when
-    complete, and a directory without one starts fresh) or ``overwrite``.
-    ``cfg.log.time_limit_s`` is the time limit of all the seeds together: each seed stops cleanly
-    with a checkpoint when it runs out, and the seeds not begun with ``MIN_SEED_S`` left are not
-    started (their summaries say ``"not_started": True``).
+    process a run reuses the trainer (compiled chunk and evaluation) of an earlier run of the same
+    program (the same config but for the seed), so it skips the interpreter's start-up, the trace
+    and the compile. Each run's metrics are those of the same config trained alone. Every
+    directory is checked before anything trains: one that holds a run is refused unless ``resume``
+    (then it continues from its checkpoint, or is skipped when complete, and a directory without
+    one starts fresh) or ``overwrite``.
+    The first config's ``log.time_limit_s`` is the limit of all the runs together: a run stops
+    cleanly with a checkpoint when it is out of time, and the runs not begun with ``MIN_RUN_S``
+    left are not started (their summaries say ``"not_started": True``).
     """
-    if not seeds or len(set(seeds)) != len(seeds):
-        raise config_lib.ConfigError(f"seeds must be distinct and at least one, got {list(seeds)}")
-    if cfg.num_seeds != 1:
-        raise config_lib.ConfigError(f"seeds one after another are one-seed runs each; got num_seeds={cfg.num_seeds}")
-    if "{seed}" not in run_dir:
-        raise config_lib.ConfigError(f"--run-dir for several seeds must hold {{seed}}, e.g. runs/flock-s{{seed}}; got {run_dir}")
-    dirs = [run_dir.format(seed=s) for s in seeds]
-    config_lib.validate(cfg)
+    if not cfgs:
+        raise config_lib.ConfigError("no runs to train")
+    if any(c.num_seeds != 1 for c in cfgs):
+        raise config_lib.ConfigError("runs in turn are one-seed runs each; got num_seeds="
+                                     + ",".join(str(c.num_seeds) for c in cfgs))
+    fields = ("{seed}",) + (("{variant}",) if len({c.variant for c in cfgs}) > 1 else ())
+    if not all(f in run_dir for f in fields):
+        raise config_lib.ConfigError(f"--run-dir for several runs must hold {' and '.join(fields)}, e.g. "
+                                     f"runs/flock-{'-'.join(f for f in reversed(fields))}; got {run_dir}")
+    dirs = [run_dir.format(seed=c.seed, variant=c.variant) for c in cfgs]
+    if len(set(dirs)) != len(dirs):
+        raise config_lib.ConfigError(f"two runs would share a run dir: {sorted(d for d in dirs if dirs.count(d) > 1)[0]}")
     fresh = []
-    for d in dirs:
+    for c, d in zip(cfgs, dirs):
+        config_lib.validate(c)
         if os.path.exists(d) and not os.path.isdir(d):
             raise config_lib.ConfigError(f"--run-dir {d} is a file, not a directory")
-        has_ckpt = ckpt.latest(d) is not None if os.path.isdir(os.path.join(d, "checkpoints")) else False
+        has_ckpt = os.path.isdir(os.path.join(d, "checkpoints")) and ckpt.latest(d) is not None
         taken = os.path.isdir(d) and any(os.path.exists(os.path.join(d, n)) for n in _RUN_FILES)
         if taken and not (resume and has_ckpt) and not overwrite:
             raise config_lib.ConfigError(f"{d} already holds a run" + (" without a checkpoint to resume" if resume else "")
                                          + ": pass --resume to continue it, --overwrite to replace it, or another --run-dir")
         fresh.append(not (resume and has_ckpt))
     t0 = time.perf_counter()
-    limit = cfg.log.time_limit_s
-    trainer, out = None, []
-    for s, d, new in zip(seeds, dirs, fresh):
+    limit = cfgs[0].log.time_limit_s
+    trainers, out = {}, []
+    for c, d, new in zip(cfgs, dirs, fresh):
         left = limit - (time.perf_counter() - t0) if limit else 0.0
-        if limit and left < MIN_SEED_S:
+        if limit and left < MIN_RUN_S:
             if not quiet:
-                print(f"seed {s} not started: {left:.0f} s of log.time_limit_s={limit:g} left", flush=True)
-            out.append({"run_dir": d, "seed": s, "not_started": True})
+                print(f"{d} not started: {left:.0f} s of log.time_limit_s={limit:g} left", flush=True)
+            out.append({"run_dir": d, "seed": c.seed, "variant": c.variant, "not_started": True})
             continue
-        seed_cfg = dataclasses.replace(cfg, seed=s, log=dataclasses.replace(cfg.log, time_limit_s=max(left, 0.0)))
+        c = dataclasses.replace(c, log=dataclasses.replace(c.log, time_limit_s=max(left, 0.0) if limit else 0.0))
         if not quiet:
-            print(f"== seed {s}: {d}" + (f" ({left:.0f} s left)" if limit else ""), flush=True)
-        summary = run(seed_cfg, d, resume=not new, overwrite=overwrite and new, quiet=quiet, trainer=trainer)
-        trainer = summary.get("trainer", trainer)
-        out.append({**summary, "seed": s})
+            print(f"== {c.variant} seed {c.seed}: {d}" + (f" ({left:.0f} s left)" if limit else ""), flush=True)
+        key = _program_key(c)
+        summary = run(c, d, resume=not new, overwrite=overwrite and new, quiet=quiet, trainer=trainers.get(key))
+        if "trainer" in summary:
+            trainers[key] = summary["trainer"]
+        out.append({**summary, "seed": c.seed, "variant": c.variant})
     return out
