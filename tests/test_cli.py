@@ -157,6 +157,12 @@ def test_cpu_smoke_every_variant(tmp_path, variant):
     (["--obs-noise-std", "5"], "obs_noise is 'none'"),
     (["--set", "ppo.actorlr=1e-3"], "did you mean ppo.actor_lr"),
     (["--set", "env.reset_controller=maybe"], "expected true or false"),
+    (["--seeds", "0,x", "--run-dir", "r-s{seed}"], "--seeds takes comma-separated integers"),
+    (["--seeds", "1,1", "--run-dir", "r-s{seed}"], "list distinct values"),
+    (["--seeds", "0,1", "--run-dir", "r"], "--run-dir with {seed} in it"),
+    (["--variant", "pixels,ae", "--seeds", "0,1", "--run-dir", "r-s{seed}"], "with {variant} and {seed} in it"),
+    (["--variant", "pixels,sac", "--run-dir", "r-{variant}"], "unknown variant 'sac'"),
+    (["--seeds", "0,1", "--num-seeds", "2", "--run-dir", "r-s{seed}"], "exclude --num-seeds"),
 ])
 def test_bad_input_one_clear_message(args, message):
     p = _train("--preset", "cpu-smoke", *args, timeout=300)  # the later flag wins

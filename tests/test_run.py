@@ -144,5 +144,5 @@ def test_runs_in_turn_reuse_their_program_and_match_each_run_alone(tmp_path):
     short = _cfg(seed=3, log={"iters_per_chunk": 2, "eval_every": 0, "eval_episodes": 1, "time_limit_s": 5.0})
     out = run_in_turn([short], pattern, quiet=True)
     assert out[0]["not_started"] and not os.path.exists(pattern.format(variant="truestate", seed=3))
-    with pytest.raises(config.ConfigError, match=r"\{variant\}"):
+    with pytest.raises(config.ConfigError, match=r"must hold \{variant\}, e.g."):
         _in_turn([4], str(tmp_path / "s{seed}"), variants=("truestate", "pixels"))

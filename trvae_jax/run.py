@@ -393,16 +393,17 @@ def run_in_turn(cfgs: list[config_lib.TrainConfig], run_dir: str, resume: bool =
     if any(c.num_seeds != 1 for c in cfgs):
         raise config_lib.ConfigError("runs in turn are one-seed runs each; got num_seeds="
                                      + ",".join(str(c.num_seeds) for c in cfgs))
-    fields = ("{seed}",) + (("{variant}",) if len({c.variant for c in cfgs}) > 1 else ())
+    for c in cfgs:
+        config_lib.validate(c)
+    fields = [f for f, vals in (("{variant}", {c.variant for c in cfgs}), ("{seed}", {c.seed for c in cfgs})) if len(vals) > 1]
     if not all(f in run_dir for f in fields):
         raise config_lib.ConfigError(f"--run-dir for several runs must hold {' and '.join(fields)}, e.g. "
-                                     f"runs/flock-{'-'.join(f for f in reversed(fields))}; got {run_dir}")
+                                     f"runs/flock-{'-s'.join(fields)}; got {run_dir}")
     dirs = [run_dir.format(seed=c.seed, variant=c.variant) for c in cfgs]
     if len(set(dirs)) != len(dirs):
         raise config_lib.ConfigError(f"two runs would share a run dir: {sorted(d for d in dirs if dirs.count(d) > 1)[0]}")
     fresh = []
     for c, d in zip(cfgs, dirs):
-        config_lib.validate(c)
         if os.path.exists(d) and not os.path.isdir(d):
             raise config_lib.ConfigError(f"--run-dir {d} is a file, not a directory")
         has_ckpt = os.path.isdir(os.path.join(d, "checkpoints")) and ckpt.latest(d) is not None
