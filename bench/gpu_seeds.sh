@@ -12,7 +12,8 @@
 # nothing. The process stops cleanly with a checkpoint DEADLINE_S seconds after this script began
 # (seeds not begun with 30 s left are not started); each seed's run dir comes back as
 # $OUT/NAME-s<s>.tgz, the XLA cache (once, at the end, when there is time) as jax-cache-gpu.tgz.
-# The device tool returns at most 8 files: 7 seeds and the cache. The wheels are installed once
+# The device tool returns at most 8 files: 7 run dirs and the cache; only the run dirs this call
+# wrote go back (one carried in complete stays out). The wheels are installed once
 # per call (bench/gpu_lib.sh); set NO_CACHE_PACK=1 when a caller packs the cache itself.
 set -u
 . bench/gpu_lib.sh
@@ -23,6 +24,7 @@ export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
 [ -s .commit ] && export TRVAE_JAX_COMMIT=$(cat .commit)  # the copied tree's commit (bench/gpu_call.sh)
 unpack_cache
 variants=${VARIANTS:-}
+[ -z "$variants" ] && [[ $name == *"{variant}"* ]] && { echo "NAME $name holds {variant}: set VARIANTS" >&2; exit 2; }
 names=()
 for s in $seeds; do for v in ${variants:-_}; do names+=("${name//\{variant\}/$v}-s$s"); done; done
 for n in "${names[@]}"; do
@@ -31,6 +33,7 @@ for n in "${names[@]}"; do
   if [ -f "runs/carry/$n.tgz" ]; then tar xzf "runs/carry/$n.tgz" -C runs || exit 1
   elif ls runs/carry/"$n".tgz.part-* >/dev/null 2>&1; then cat runs/carry/"$n".tgz.part-* | tar xz -C runs || exit 1; fi
 done
+touch /tmp/gpu_seeds.start  # run dirs not written after this (carried in complete) do not go back
 left=$((deadline - SECONDS))
 echo "commit ${TRVAE_JAX_COMMIT:-unstamped}; $(nvidia-smi --query-gpu=name --format=csv,noheader | head -1); seeds $seeds of $name${variants:+ ($variants)}, ${left} s left"
 vflag=(); [ -n "$variants" ] && vflag=(--variant "${variants// /,}")
@@ -39,7 +42,7 @@ python3 train.py "$@" "${vflag[@]}" --seeds "${seeds// /,}" --run-dir "runs/$nam
 rc=$?
 if [ -n "${OUT:-}" ]; then
   for n in "${names[@]}"; do
-    [ -d "runs/$n" ] || continue
+    [ -d "runs/$n" ] && [ -n "$(find "runs/$n" -newer /tmp/gpu_seeds.start -print -quit)" ] || continue
     tar czf "$OUT/$n.tgz" -C runs "$n" && split_large "$OUT/$n.tgz"
   done
   [ -z "${NO_CACHE_PACK:-}" ] && [ $((deadline - SECONDS)) -ge 10 ] && pack_cache "$OUT"

@@ -138,7 +138,10 @@ def test_runs_in_turn_reuse_their_program_and_match_each_run_alone(tmp_path):
         _in_turn([2, 0], pattern)
     assert not os.path.exists(pattern.format(variant="truestate", seed=2))
     # with it, the complete run costs nothing and the new one starts fresh
+    done = os.path.join(pattern.format(variant="truestate", seed=0), "config.json")
+    before = open(done).read()
     out = _in_turn([0, 2], pattern, resume=True)
+    assert open(done).read() == before  # a complete run's files stay as they were
     assert out[0]["complete"] and [r["iteration"] for r in _rows(pattern.format(variant="truestate", seed=2))] == [1, 2, 3, 4]
     # a time limit too short for one run's start-up starts none
     short = _cfg(seed=3, log={"iters_per_chunk": 2, "eval_every": 0, "eval_episodes": 1, "time_limit_s": 5.0})

@@ -227,6 +227,10 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
         dropped = sum(_truncate_metrics(os.path.join(p.dir, "metrics.jsonl"), meta["iteration"]) for p in points) if main else 0
         say(f"resumed from {path} (iteration {meta['iteration']}, {meta['env_steps']} env steps"
             + (f"; dropped {dropped} metric rows written after it)" if dropped else ")"))
+    if resume and meta["iteration"] >= planned:  # nothing to do, and nothing written: its files stay as they were
+        say(f"{run_dir} is already complete ({meta['iteration']} of {planned} iterations): nothing to do")
+        return {"compile_s": 0.0, "run_dir": run_dir, "last": {}, "last_return": float("nan"), "eval_return": None,
+                "train_s": 0.0, "iterations": int(meta["iteration"]), "runner": runner, "complete": True}
     # Only now, after a resume was accepted: config.json describes the run in each directory.
     versions = _versions()
     for p in points if main else []:
