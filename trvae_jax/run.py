@@ -433,5 +433,6 @@ def run_in_turn(cfgs: list[config_lib.TrainConfig], run_dir: str, resume: bool =
         summary = run(c, d, resume=not new, overwrite=overwrite and new, quiet=quiet, trainer=trainers.get(key))
         if "trainer" in summary:
             trainers[key] = summary["trainer"]
+        summary.pop("runner", None)  # the run's state is in its checkpoint: not held on the device for the next runs
         out.append({**summary, "seed": c.seed, "variant": c.variant})
     return out
