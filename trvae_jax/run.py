@@ -263,7 +263,7 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
         compile_s = time.perf_counter() - t0
         evaluate, eval_compile_s = eval_future.result() if eval_future else (None, 0.0)
     both_s = time.perf_counter() - t0
-    say(f"the training chunk and evaluation of the run before, reused ({both_s:.1f} s)" if reused else
+    say(f"the training chunk and evaluation of an earlier run of this program, reused ({both_s:.1f} s)" if reused else
         f"compiled the training chunk ({per_chunk} iterations) in {compile_s:.1f} s"
         + (f", the evaluation in {eval_compile_s:.1f} s beside it ({both_s:.1f} s for both)" if evaluate else ""))
 
