@@ -18,7 +18,7 @@ set -u
 . bench/gpu_lib.sh
 name=$1 limit=$2; shift 2
 t0=$SECONDS
-install_wheels || exit 1  # a no-op under bench/gpu_seeds.sh and gpu_rows.sh, which installed them
+install_wheels || exit 1  # a no-op when a calling script installed them (WHEELS_INSTALLED)
 export PYTHONPATH=/tmp/site:$PWD XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
 # The run dir's config.json names the copied tree's commit: .commit, written here before the call
@@ -38,7 +38,7 @@ rc=$?
 if [ -n "${OUT:-}" ]; then
   tar czf "$OUT/$name.tgz" -C runs "$name" || exit 1
   split_large "$OUT/$name.tgz"
-  # NO_CACHE_PACK=1: the caller packs the cache once, after its last call (bench/gpu_seeds.sh, gpu_rows.sh)
+  # NO_CACHE_PACK=1: a calling script packs the cache once, after its last call
   [ -n "${NO_CACHE_PACK:-}" ] || pack_cache "$OUT"
   ls -la "$OUT"
 fi
