@@ -135,6 +135,13 @@ class _Point(NamedTuple):
 _RUN_FILES = ("config.json", "metrics.jsonl", "checkpoints", "policy", "sweep.json")
 
 
+def _holds_run(run_dir: str) -> bool:
+    """Whether ``run_dir`` already holds a run's files; a file in its place is an error."""
+    if os.path.exists(run_dir) and not os.path.isdir(run_dir):
+        raise config_lib.ConfigError(f"--run-dir {run_dir} is a file, not a directory")
+    return os.path.isdir(run_dir) and any(os.path.exists(os.path.join(run_dir, n)) for n in _RUN_FILES)
+
+
 def _compile_timed(fn, *args):
     """``fn`` (jitted) compiled for ``args``, and the seconds that took."""
     t0 = time.perf_counter()
@@ -171,9 +178,7 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
     # refused if it does not fit) before any run directory is touched.
     starts = ckpt.policy_starts(cfg, prog.num_seeds) if cfg.init_policy and not resume else None
     run_dir = run_dir or default_run_dir(cfg) + ("-sweep" if sweep else "")
-    if os.path.exists(run_dir) and not os.path.isdir(run_dir):
-        raise config_lib.ConfigError(f"--run-dir {run_dir} is a file, not a directory")
-    taken = os.path.isdir(run_dir) and any(os.path.exists(os.path.join(run_dir, n)) for n in _RUN_FILES)
+    taken = _holds_run(run_dir)
     if resume:
         path = ckpt.latest(run_dir)
         if path is None:
@@ -408,10 +413,8 @@ def run_in_turn(cfgs: list[config_lib.TrainConfig], run_dir: str, resume: bool =
         raise config_lib.ConfigError(f"two runs would share a run dir: {sorted(d for d in dirs if dirs.count(d) > 1)[0]}")
     fresh = []
     for c, d in zip(cfgs, dirs):
-        if os.path.exists(d) and not os.path.isdir(d):
-            raise config_lib.ConfigError(f"--run-dir {d} is a file, not a directory")
-        has_ckpt = os.path.isdir(os.path.join(d, "checkpoints")) and ckpt.latest(d) is not None
-        taken = os.path.isdir(d) and any(os.path.exists(os.path.join(d, n)) for n in _RUN_FILES)
+        taken = _holds_run(d)
+        has_ckpt = taken and ckpt.latest(d) is not None
         if taken and not (resume and has_ckpt) and not overwrite:
             raise config_lib.ConfigError(f"{d} already holds a run" + (" without a checkpoint to resume" if resume else "")
                                          + ": pass --resume to continue it, --overwrite to replace it, or another --run-dir")
