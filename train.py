@@ -93,12 +93,8 @@ def main(argv=None) -> int:
             seeds = [int(x) for x in (args.seeds or str(args.seed)).replace(" ", ",").split(",") if x.strip()]
         except ValueError:
             ap.error(f"--seeds takes comma-separated integers, got {args.seeds!r}")
-        if not seeds or len(set(seeds)) != len(seeds) or len(set(variant_list)) != len(variant_list):
-            ap.error(f"--seeds and --variant list distinct values, got {args.seeds!r} and {args.variant!r}")
-        need = [f for f, many in (("{variant}", len(variant_list) > 1), ("{seed}", len(seeds) > 1)) if many]
-        if not args.run_dir or not all(f in args.run_dir for f in need):
-            ap.error(f"several runs in turn need --run-dir with {' and '.join(need)} in it, "
-                     f"e.g. --run-dir 'runs/flock-pid-{'-s'.join(need)}'")
+        if not args.run_dir:  # what it must hold ({seed}, {variant}) run_in_turn checks
+            ap.error("runs in turn need --run-dir, e.g. --run-dir 'runs/flock-pid-{variant}-s{seed}'")
         if args.num_seeds != 1 or args.grid or args.devices not in (None, "1"):
             ap.error("runs in turn are one-seed runs on one device: they exclude --num-seeds, --grid and --devices")
         if args.seeds is not None and args.seed != 0:

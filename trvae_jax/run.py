@@ -250,10 +250,6 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
     runner = parallel.place(runner, prog)  # on cfg.devices devices (a checkpoint of N resumes on M)
     start_it = int(parallel.to_host(runner.iteration)[0])
     per_chunk = cfg.log.iters_per_chunk
-    if start_it >= planned:
-        say(f"{run_dir} is already complete ({start_it} of {planned} iterations): nothing to do")
-        return {"compile_s": 0.0, "run_dir": run_dir, "last": {}, "last_return": float("nan"), "eval_return": None,
-                "train_s": 0.0, "iterations": start_it, "runner": runner, "complete": True}
     boards = [_Board(p.dir, cfg.log.tensorboard and main) for p in points]
     eval_keys = parallel.replicate(jnp.tile(jax.random.split(jax.random.PRNGKey(cfg.seed + 10_000), k), (len(points), 1)), prog)
     if not reused:
@@ -408,7 +404,10 @@ def run_in_turn(cfgs: list[config_lib.TrainConfig], run_dir: str, resume: bool =
     if not all(f in run_dir for f in fields):
         raise config_lib.ConfigError(f"--run-dir for several runs must hold {' and '.join(fields)}, e.g. "
                                      f"runs/flock-{'-s'.join(fields)}; got {run_dir}")
-    dirs = [run_dir.format(seed=c.seed, variant=c.variant) for c in cfgs]
+    try:
+        dirs = [run_dir.format(seed=c.seed, variant=c.variant) for c in cfgs]
+    except (KeyError, IndexError, ValueError) as e:
+        raise config_lib.ConfigError(f"--run-dir {run_dir}: only {{seed}} and {{variant}} are filled in ({e!r})") from e
     if len(set(dirs)) != len(dirs):
         raise config_lib.ConfigError(f"two runs would share a run dir: {sorted(d for d in dirs if dirs.count(d) > 1)[0]}")
     fresh = []
