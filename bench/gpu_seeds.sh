@@ -33,7 +33,7 @@ for n in "${names[@]}"; do
   if [ -f "runs/carry/$n.tgz" ]; then tar xzf "runs/carry/$n.tgz" -C runs || exit 1
   elif ls runs/carry/"$n".tgz.part-* >/dev/null 2>&1; then cat runs/carry/"$n".tgz.part-* | tar xz -C runs || exit 1; fi
 done
-touch /tmp/gpu_seeds.start  # run dirs not written after this (carried in complete) do not go back
+start_mark=$(mktemp)  # run dirs not written after this (carried in complete) do not go back
 left=$((deadline - SECONDS))
 echo "commit ${TRVAE_JAX_COMMIT:-unstamped}; $(nvidia-smi --query-gpu=name --format=csv,noheader | head -1); seeds $seeds of $name${variants:+ ($variants)}, ${left} s left"
 vflag=(); [ -n "$variants" ] && vflag=(--variant "${variants// /,}")
@@ -42,7 +42,7 @@ python3 train.py "$@" "${vflag[@]}" --seeds "${seeds// /,}" --run-dir "runs/$nam
 rc=$?
 if [ -n "${OUT:-}" ]; then
   for n in "${names[@]}"; do
-    [ -d "runs/$n" ] && [ -n "$(find "runs/$n" -newer /tmp/gpu_seeds.start -print -quit)" ] || continue
+    [ -d "runs/$n" ] && [ -n "$(find "runs/$n" -newer "$start_mark" -print -quit)" ] || continue
     tar czf "$OUT/$n.tgz" -C runs "$n" && split_large "$OUT/$n.tgz"
   done
   [ -z "${NO_CACHE_PACK:-}" ] && [ $((deadline - SECONDS)) -ge 10 ] && pack_cache "$OUT"
