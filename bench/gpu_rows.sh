@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Several rows side by side on one GPU, in one device call:
-#   bash bench/gpu_rows.sh DEADLINE_S 'NAME;SEEDS;TRAIN_ARGS' ['NAME;SEEDS;TRAIN_ARGS' ...]
+#   bash bench/gpu_rows.sh DEADLINE_S 'NAME;SEEDS;TRAIN_ARGS[;VARIANTS]' ['NAME;SEEDS;TRAIN_ARGS' ...]
 # e.g. bash bench/gpu_rows.sh 570 'flock-pid-vae-jcs-reset;0 1 2 3 4;--variant vae --reset-controller'
 #
 # Each row is a bench/gpu_seeds.sh (its seeds one after another, each resumable) running as its own
-# process at the same time as the others. The idea: at the paper preset (E = 20) one training
+# process at the same time as the others; a fourth field is that row's VARIANTS (gpu_seeds.sh's
+# {variant} rows). The idea: at the paper preset (E = 20) one training
 # program leaves the card idle between its many small kernels, which other processes' programs
 # could fill. Measured, it does not pay: three rows side by side reach 0.64x the env steps/s of the
 # same seeds one after another (docs/benchmarks.md, "commit f0860e7"; the processes' contexts take
@@ -15,6 +16,9 @@
 # (runs/NAME-s<k>.tgz each) come back bundled as $OUT/rows.tar, in 15 MB parts rows.tar.part-00,
 # -01, ... when larger (here: cat the parts | tar x -C runs/gpu), and the cache as
 # $OUT/jax-cache-gpu.tgz. Each row's log is printed when all have ended.
+# SERIAL=1 runs the rows one after another instead, each with what is left of the one deadline:
+# a queue of rows with different seeds or arguments in one call (two gpu_seeds.sh in a row would
+# each count their deadline from their own start and together overrun the call's limit).
 set -u
 . bench/gpu_lib.sh
 deadline=$1; shift
@@ -23,19 +27,26 @@ install_wheels || exit 1
 unpack_cache
 out=${OUT:-/tmp/gpu_rows_out}
 logs=$(mktemp -d)
+for spec in "$@"; do  # every row checked before any starts
+  IFS=';' read -r name seeds _ <<< "$spec"
+  [ -n "$name" ] && [ -n "$seeds" ] || { echo "bad row (want 'NAME;SEEDS;TRAIN_ARGS[;VARIANTS]'): $spec" >&2; exit 2; }
+done
 names=()
 for spec in "$@"; do
-  IFS=';' read -r name seeds args <<< "$spec"
-  [ -n "$name" ] && [ -n "$seeds" ] || { echo "bad row (want 'NAME;SEEDS;TRAIN_ARGS'): $spec" >&2; exit 2; }
+  IFS=';' read -r name seeds args variants <<< "$spec"
+  left=$((deadline - 25 - SECONDS))
+  if [ -n "${SERIAL:-}" ] && [ "$left" -lt 60 ]; then echo "not started (${left} s left): $name"; continue; fi
   names+=("$name")
-  mkdir -p "$out/rows/$name"
+  dir=$out/rows/${name//[\{\}]/}  # flock-pid-{variant}-... -> flock-pid-variant-...
+  mkdir -p "$dir"
+  echo "started $name ($seeds${variants:+; $variants}), ${left} s left: $args"
   # shellcheck disable=SC2086  # the row's train.py arguments are words
-  OUT=$out/rows/$name NO_CACHE_PACK=1 \
-    bash bench/gpu_seeds.sh "$name" "$((deadline - 25 - SECONDS))" "$seeds" $args > "$logs/$name.log" 2>&1 &
-  echo "started $name ($seeds): $args"
+  OUT=$dir NO_CACHE_PACK=1 VARIANTS=$variants \
+    bash bench/gpu_seeds.sh "$name" "$left" "$seeds" $args > "$logs/${#names[@]}.log" 2>&1 &
+  [ -n "${SERIAL:-}" ] && wait
 done
 wait
-for name in "${names[@]}"; do echo "==== $name"; grep -v '^-r\|^total\|^d' "$logs/$name.log"; done
+for i in "${!names[@]}"; do echo "==== ${names[$i]}"; grep -v '^-r\|^total\|^d' "$logs/$((i + 1)).log"; done
 find "$out/rows" -name '*.tgz*' -printf '%P %s\n'
 tar cf "$out/rows.tar" -C "$out/rows" . && rm -rf "$out/rows" && split_large "$out/rows.tar"
 pack_cache "$out"
