@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Short GPU measurements in one device call (or after a long run, in what is left of the call):
 #   bash bench/gpu_benches.sh [DEADLINE_S [GROUPS]]
-# GROUPS (quoted, space-separated) picks and orders: replay latency nnls graphs solver members learner
-# baselines contacts backends (the default, in this order: paper-preset TRVAE iterations with
-# sleeping landmarks, without and with their fall replayed; the block solve's Newton loop at the
+# GROUPS (quoted, space-separated) picks and orders: cmdbuf replay latency nnls graphs solver members
+# learner baselines contacts backends (the default, in this order: paper-preset TRVAE iterations
+# with sleeping landmarks under XLA's default CUDA graphs and with its loops and conds in them too;
+# without and with the landmarks' fall replayed; the block solve's Newton loop at the
 # paper preset's E = 20 (MJX's while_loop against a fixed count; the DYN layer's NNLS under a vmap
 # over seeds; then both loops with XLA's while loops in CUDA graphs), the learner's step at 5
 # seeds vmapped and looped (seeds_learner) and 5 and 40 seeds in one program against one, the
@@ -13,7 +14,7 @@
 # default 580), so that one that hangs cannot eat the call and the last ones are skipped cleanly.
 set -u
 deadline=${1:-580}
-all_groups="replay latency nnls graphs solver members learner baselines contacts backends"
+all_groups="cmdbuf replay latency nnls graphs solver members learner baselines contacts backends"
 groups=${2:-$all_groups}
 for g in $groups; do
   case " $all_groups " in *" $g "*) ;; *) echo "unknown group: $g (the groups: $all_groups)" >&2; exit 2 ;; esac
@@ -26,6 +27,20 @@ run() {  # run SECONDS CMD...: CMD under a timeout of at most SECONDS, none if n
   local want=$1 left=$((deadline - SECONDS)); shift
   [ "$left" -gt 20 ] || { echo "skipped (no time left): $*"; return; }
   timeout "$((want < left ? want : left))" "$@" 2>&1 | grep -v warp
+}
+g_cmdbuf() {
+  # XLA:GPU captures runs of kernels in CUDA graphs (command buffers) but by default ends a graph at
+  # every cond and while loop, and a cond reads its predicate back to the host (ConditionalThunk:
+  # a copy and a host block), so each batch-level branch of an env step (the sleeping batch, the
+  # drones' contact test, the render hold) is a round trip. +CONDITIONAL,+WHILE puts them in the
+  # graphs as conditional nodes (predicates stay on the device). At E = 8192 this gained nothing
+  # (docs/benchmarks.md, the vision env); E = 20 is launch-bound.
+  local jcs="--set env.backend=jax_contacts --set env.sleeping_landmarks=true"
+  for f in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"; do
+    echo "XLA_FLAGS=${f:-(default)}"
+    # shellcheck disable=SC2086  # $jcs holds two --set pairs
+    XLA_FLAGS=$f run 100 python3 bench/train_throughput.py --variant trvae $jcs | tail -1
+  done
 }
 g_replay() {
   # replay_landmark_fall (docs/physics.md): the first ~26 steps of every episode in the drones-only
