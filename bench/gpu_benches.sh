@@ -96,6 +96,9 @@ g_learner() {
   run 60 python3 bench/learner_throughput.py --variants trvae --seeds 5 | tail -1
 }
 g_baselines() {
+  # the minibatch step alone (MA2CL's with its auxiliary step; the paper: MA-TRVAE trains about 20 %
+  # faster than MA2CL), then whole iterations from fresh policies
+  run 150 python3 bench/learner_throughput.py --variants trvae,ma2cl,mat,pixels
   for v in ma2cl mat; do
     run 70 python3 bench/train_throughput.py --variant "$v" --iters-per-chunk 2 --chunks 2 | tail -2
   done

@@ -20,6 +20,10 @@ with phi_old once per update) hands the step the anchor's posterior of its image
 (``batch["posterior_old"]``); ``encoded`` lets the loss encode them with phi_old itself, as every
 minibatch step did before. The difference, times ``ppo_epoch`` x ``num_mini_batch`` steps, is
 what the trainer saves per iteration.
+
+A variant with an auxiliary task (``ma2cl``) runs it after every PPO step, as the trainer does, on
+a rollout of the paper preset's size (``ppo.num_steps`` x ``ppo.num_envs`` random frames; one seed
+only), so its ms per step is MA2CL's whole minibatch step against the other variants'.
 """
 
 from __future__ import annotations
@@ -54,6 +58,14 @@ def bench(variant, pairs, n, steps=20, repeats=3, precision="fp32", seeds=1, see
                  advantage=jnp.asarray(rng.normal(size=(seeds, pairs)), jnp.float32))
     if seeds == 1:  # as the trainer runs one seed: no vmap at all
         params, batch = jax.tree.map(lambda x: x[0], (params, batch))
+    aux, rollout = None, None
+    if model.auxiliary is not None:
+        if seeds != 1:
+            raise SystemExit(f"--variants {variant}: its auxiliary task is timed for one seed only (--seeds 1)")
+        t, e = cfg.ppo.num_steps, cfg.ppo.num_envs
+        rollout = dict(pixels=jnp.asarray(rng.integers(0, 256, (t, e, n, 48, 64, 4), dtype=np.uint8)),
+                       action=jnp.asarray(rng.uniform(-1, 1, (t, e, n, 3)), jnp.float32), done=jnp.zeros((t, e), bool))
+        aux = jax.jit(model.auxiliary.init)(jax.random.PRNGKey(3), params)
     phi_old = params.get("encoder")
     if anchor == "given" and model.posterior is not None:
         def posterior(enc, px):  # [pairs, n, H, W, C] -> ([pairs, n, d], [pairs, n, d])
@@ -67,27 +79,37 @@ def bench(variant, pairs, n, steps=20, repeats=3, precision="fp32", seeds=1, see
         u, o = opt.update(g, o, p)
         return optax.apply_updates(p, u), o, m["total_loss"]
 
+    def one_aux_step(p, o, a, b, phi, ro, k):  # the PPO step, then the auxiliary task's (the trainer's order)
+        k_loss, k_aux = jax.random.split(k)
+        p, o, loss = one_step(p, o, b, phi, k_loss)
+        p, a, _ = model.auxiliary.update(p, a, ro, k_aux)
+        return p, o, a, loss
+
     per_seed = jax.custom_batching.sequential_vmap(one_step) if seeds_learner == "loop" else one_step
     step_all = one_step if seeds == 1 else jax.vmap(per_seed, in_axes=(0, 0, 0, 0, None))
 
-    def run(params, opt_state, key, batch):  # the batch an argument: a closed-over one is folded as a constant
+    def run(params, opt_state, aux, key, batch, rollout):  # arrays as arguments: closed over, they fold as constants
         def step(carry, k):
-            p, o, loss = step_all(*carry, batch, phi_old, k)
-            return (p, o), loss
+            if aux is None:
+                p, o, loss = step_all(*carry, batch, phi_old, k)
+                return (p, o), loss
+            p, o, a, loss = one_aux_step(*carry, batch, phi_old, rollout, k)
+            return (p, o, a), loss
 
-        return jax.lax.scan(step, (params, opt_state), jax.random.split(key, steps))
+        carry = (params, opt_state) if aux is None else (params, opt_state, aux)
+        return jax.lax.scan(step, carry, jax.random.split(key, steps))
 
     init_opt = opt.init if seeds == 1 else jax.vmap(opt.init)
     f = jax.jit(run)
     t0 = time.perf_counter()
-    c = f.lower(params, init_opt(params), jax.random.PRNGKey(1), batch).compile()
+    c = f.lower(params, init_opt(params), aux, jax.random.PRNGKey(1), batch, rollout).compile()
     comp = time.perf_counter() - t0
-    out = c(params, init_opt(params), jax.random.PRNGKey(1), batch)
+    out = c(params, init_opt(params), aux, jax.random.PRNGKey(1), batch, rollout)
     jax.block_until_ready(out)
     ts = []
     for r in range(repeats):
         t0 = time.perf_counter()
-        out = c(params, init_opt(params), jax.random.PRNGKey(2 + r), batch)
+        out = c(params, init_opt(params), aux, jax.random.PRNGKey(2 + r), batch, rollout)
         jax.block_until_ready(out)
         ts.append(time.perf_counter() - t0)
     dt = sorted(ts)[len(ts) // 2]
