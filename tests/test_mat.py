@@ -2,6 +2,7 @@
 the auto-regressive acting against the parallel (teacher-forced) decoding, the joint log-prob,
 the causal attention against NumPy, and MAT's PPO loss against its formula."""
 
+import functools
 import math
 from types import SimpleNamespace
 
@@ -18,9 +19,11 @@ from trvae_jax.model import make_model
 def _model(agents):
     cfg = config.make_config("cpu-smoke", variant="mat", agents=agents)
     model = make_model(cfg, 3)
-    return cfg, model, model.init(jax.random.PRNGKey(0), agents)
+    # jitted, like every program below: op by op, the init and the redraw cost seconds of per-op compiles
+    return cfg, model, jax.jit(model.init, static_argnums=1)(jax.random.PRNGKey(0), agents)
 
 
+@functools.partial(jax.jit, static_argnums=1)
 def _scrambled(params, scale=0.5):
     """Every parameter redrawn N(0, scale^2): at init the 0.01 gains make attention nearly uniform
     and nearly silent, which would hide a leak between agents below any tolerance."""
@@ -33,7 +36,19 @@ def _pixels(key, b, n):
     return jax.random.randint(key, (b, n, 48, 64, 4), 0, 255).astype(jnp.uint8)
 
 
+def _act(model, params, pixels, key, deterministic=False):
+    """``model.act`` on pixel observations, jitted."""
+    return _jit_act(model.act, params, pixels, key, deterministic)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def _jit_act(act, params, pixels, key, deterministic):
+    return act(params, SimpleNamespace(pixels=pixels), key, deterministic)
+
+
+@jax.jit
 def _decode(params, pixels, action):
+    """The teacher-forced decoding of ``action``: (mean, std)."""
     net = mat.MAT(3)
     rep, _ = net.apply(params["transformer"], pixels, method=mat.MAT.encode)
     return net.apply(params["transformer"], mat.shift(action), rep, method=mat.MAT.decode)
@@ -67,14 +82,14 @@ def test_acting_agent_by_agent_matches_the_parallel_decoding_of_its_own_actions(
     _, model, params = _model(agents)
     params = _scrambled(params, 0.2)
     px = _pixels(jax.random.PRNGKey(3), 5, agents)
-    action, logp, v = model.act(params, SimpleNamespace(pixels=px), jax.random.PRNGKey(4))
+    action, logp, v = _act(model, params, px, jax.random.PRNGKey(4))
     assert action.shape == (5, agents, 3) and logp.shape == (5, agents, 3) and v.shape == (5, agents)
     mean, std = _decode(params, px, action)
     np.testing.assert_allclose(logp, dist.log_prob_per_dim(action, mean, std), rtol=1e-4, atol=1e-4)
     # the joint log-prob is the sum of the per-agent (and per-dimension) ones
     joint = float(jnp.sum(dist.log_prob(action, mean, std)))
     assert joint == pytest.approx(float(jnp.sum(logp)), rel=1e-4, abs=1e-3)
-    det, _, _ = model.act(params, SimpleNamespace(pixels=px), jax.random.PRNGKey(4), deterministic=True)
+    det, _, _ = _act(model, params, px, jax.random.PRNGKey(4), deterministic=True)
     mean_det, _ = _decode(params, px, det)
     np.testing.assert_allclose(det, mean_det, rtol=1e-4, atol=1e-5)  # deterministic: each action is its mean
 
@@ -99,15 +114,16 @@ def test_mat_loss_is_the_per_dimension_clipped_surrogate():
     shifting the old log-probs by one dimension's constant clips that dimension's ratio."""
     cfg, model, params = _model(2)
     px = _pixels(jax.random.PRNGKey(5), 4, 2)
-    action, logp, v = model.act(params, SimpleNamespace(pixels=px), jax.random.PRNGKey(6))
+    action, logp, v = _act(model, params, px, jax.random.PRNGKey(6))
     adv = jax.random.normal(jax.random.PRNGKey(7), (4, 2))
     batch = {"pixels": px, "action": action, "log_prob": logp, "value": v, "target": v, "advantage": adv}
-    _, m = model.loss(params, None, batch, jax.random.PRNGKey(8))
+    loss = jax.jit(model.loss)
+    _, m = loss(params, None, batch, jax.random.PRNGKey(8))
     assert float(m["policy_loss"]) == pytest.approx(-float(jnp.mean(adv)) * 3, rel=1e-4, abs=1e-6)
     assert float(m["ratio"]) == pytest.approx(1.0, abs=1e-5)
     eps = cfg.ppo.clip_eps
     old = logp.at[..., 0].add(-1.0)  # dimension 0's ratio becomes e > 1 + eps
-    _, m2 = model.loss(params, None, {**batch, "log_prob": old}, jax.random.PRNGKey(8))
+    _, m2 = loss(params, None, {**batch, "log_prob": old}, jax.random.PRNGKey(8))
     r0 = np.e
     surr0 = np.minimum(r0 * np.asarray(adv), (1 + eps) * np.asarray(adv))
     want = -np.mean(surr0 + 2 * np.asarray(adv))
