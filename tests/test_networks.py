@@ -180,10 +180,11 @@ def test_bf16_image_networks_compute_in_bf16_with_float32_params_and_outputs():
     z = jax.random.normal(KEY, (8, 64))
     enc32, enc16 = nets.NatureEncoder("vae"), nets.NatureEncoder("vae", dtype=jnp.bfloat16)
     dec32, dec16 = nets.NatureDecoder(), nets.NatureDecoder(dtype=jnp.bfloat16)
-    pe, pd = enc16.init(KEY, img), dec16.init(KEY, z)
+    jit = jax.jit  # op by op, each of these pays per-op compiles
+    pe, pd = jit(enc16.init)(KEY, img), jit(dec16.init)(KEY, z)
     assert {str(x.dtype) for x in jax.tree.leaves((pe, pd))} == {"float32"}
-    (mu32, ls32), (mu16, ls16) = enc32.apply(pe, img), enc16.apply(pe, img)
-    r32, r16 = dec32.apply(pd, z), dec16.apply(pd, z)
+    (mu32, ls32), (mu16, ls16) = jit(enc32.apply)(pe, img), jit(enc16.apply)(pe, img)
+    r32, r16 = jit(dec32.apply)(pd, z), jit(dec16.apply)(pd, z)
     for x in (mu16, ls16, r16):
         assert x.dtype == jnp.float32
     np.testing.assert_allclose(mu16, mu32, atol=0.05 * float(jnp.abs(mu32).max()))
@@ -201,7 +202,7 @@ def test_bf16_image_networks_compute_in_bf16_with_float32_params_and_outputs():
     deconvs = [d for name, d in dec_ops if name == "conv_general_dilated"]
     assert len(deconvs) == 3 and all(d == ("bfloat16", "bfloat16") for d in deconvs)
     assert [d for name, d in dec_ops if name == "dot_general"] == [("bfloat16", "bfloat16")] * 4  # fc, 3 patch matmuls
-    grads = jax.grad(lambda p: enc16.apply(p, img)[0].sum())(pe)
+    grads = jit(jax.grad(lambda p: enc16.apply(p, img)[0].sum()))(pe)
     assert {str(x.dtype) for x in jax.tree.leaves(grads)} == {"float32"}
 
 
