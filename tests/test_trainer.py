@@ -168,10 +168,9 @@ def test_seeds_learner_loop_trains_each_seed_as_it_trains_alone():
     cfg = _tiny("pixels", num_seeds=2, seeds_learner="loop", **small)
     tr = make_train(cfg)
     both = tr.chunk(tr.init_seeds(seed_keys(cfg)))[0].train.params
+    one_tr = make_train(_tiny("pixels", **small))  # one seed's program; the seed is only its keys
     for s in (0, 1):
-        one_cfg = _tiny("pixels", seed=s, **small)
-        one_tr = make_train(one_cfg)
-        alone = one_tr.chunk(one_tr.init_seeds(seed_keys(one_cfg)))[0].train.params
+        alone = one_tr.chunk(one_tr.init_seeds(seed_keys(_tiny("pixels", seed=s, **small))))[0].train.params
         chex.assert_trees_all_equal(jax.tree.map(lambda x: x[s], both), jax.tree.map(lambda x: x[0], alone))
 
 
