@@ -23,7 +23,8 @@ what the trainer saves per iteration.
 
 A variant with an auxiliary task (``ma2cl``) runs it after every PPO step, as the trainer does, on
 a rollout of the paper preset's size (``ppo.num_steps`` x ``ppo.num_envs`` random frames; one seed
-only), so its ms per step is MA2CL's whole minibatch step against the other variants'.
+only), so its ms per step is MA2CL's whole minibatch step against the other variants' (its
+images/s counts the PPO minibatch's images only).
 """
 
 from __future__ import annotations

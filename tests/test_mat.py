@@ -36,14 +36,10 @@ def _pixels(key, b, n):
     return jax.random.randint(key, (b, n, 48, 64, 4), 0, 255).astype(jnp.uint8)
 
 
+@functools.partial(jax.jit, static_argnums=0, static_argnames="deterministic")
 def _act(model, params, pixels, key, deterministic=False):
-    """``model.act`` on pixel observations, jitted."""
-    return _jit_act(model.act, params, pixels, key, deterministic)
-
-
-@functools.partial(jax.jit, static_argnums=(0, 4))
-def _jit_act(act, params, pixels, key, deterministic):
-    return act(params, SimpleNamespace(pixels=pixels), key, deterministic)
+    """``model.act`` on pixel observations."""
+    return model.act(params, SimpleNamespace(pixels=pixels), key, deterministic)
 
 
 @jax.jit
