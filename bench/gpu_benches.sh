@@ -34,12 +34,13 @@ g_cmdbuf() {
   # a copy and a host block), so each batch-level branch of an env step (the sleeping batch, the
   # drones' contact test, the render hold) is a round trip. +CONDITIONAL,+WHILE puts them in the
   # graphs as conditional nodes (predicates stay on the device). At E = 8192 this gained nothing
-  # (docs/benchmarks.md, the vision env); E = 20 is launch-bound.
+  # (docs/benchmarks.md, the vision env); E = 20 is launch-bound. 6 chunks of the trainer's 5
+  # iterations: 2 chunks of 2 could not tell the two apart (docs/benchmarks.md, commit d76e00e).
   local jcs="--set env.backend=jax_contacts --set env.sleeping_landmarks=true"
   for f in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"; do
     echo "XLA_FLAGS=${f:-(default)}"
     # shellcheck disable=SC2086  # $jcs holds two --set pairs
-    XLA_FLAGS=$f run 100 python3 bench/train_throughput.py --variant trvae $jcs | tail -1
+    XLA_FLAGS=$f run 130 python3 bench/train_throughput.py --variant trvae $jcs --iters-per-chunk 5 --chunks 6 | tail -1
   done
 }
 g_replay() {
