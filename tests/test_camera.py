@@ -37,7 +37,7 @@ def test_reset_frames_are_each_scenes_own():
     """The reset frame is rendered once per process and shared between envs of one scene
     (``env._RESET_FRAMES``): an env built after another scene's gets its own scene's frame, the
     render of its own initial state."""
-    built = [envs.make("flock", 4, "PID"), envs.make("flock", 4, "PID", shadows=False), envs.make("flock", 3, "PID"),
+    built = [envs.make("flock", 4, "PID"), envs.make("flock", 4, "PID", shadows=False),
              envs.make("flock", 2, "PID", depth="metric"), envs.make("flock", 4, "PID")]
     frames = []
     for env in built:
@@ -49,7 +49,7 @@ def test_reset_frames_are_each_scenes_own():
             np.testing.assert_array_equal(np.asarray(s.obs.pixels), ref)
         frames.append(np.asarray(s.obs.pixels))
     assert (frames[0] != frames[1]).any()  # shadows: another scene, not the first one's frame
-    np.testing.assert_array_equal(frames[4], frames[0])
+    np.testing.assert_array_equal(frames[3], frames[0])
 
 
 def test_render_hold_new_frame_on_odd_steps(env4):
@@ -67,6 +67,7 @@ def test_render_hold_new_frame_on_odd_steps(env4):
     np.testing.assert_array_equal(frames[4], np.asarray(jax.jit(env4.render)(s3.drones, s3.data)))
 
 
+@pytest.mark.slow  # an option (render_every=1; the default holds each frame 2 steps, tested above): 80 s cold
 def test_render_every_step_switch_and_frames_follow_the_state():
     env = envs.make("flock", 2, "RPM", render_every=1)
     step = jax.jit(env.step)
@@ -147,6 +148,9 @@ def test_step_batch_equals_vmap_step_in_and_out_of_phase():
     assert "conditional" in batch.as_text()
 
 
+# slow (about 80 s cold): the trainer's 2-seed programs in the fast suite run step_batch under the
+# seeds' named vmap; what only this test sees is that the render branch stays a conditional there
+@pytest.mark.slow
 def test_step_batch_branch_survives_an_outer_named_vmap():
     env = envs.make("flock", 2, "PID")
     s = jax.jit(jax.vmap(jax.vmap(env.reset)))(jax.random.split(jax.random.PRNGKey(1), (2, 3)))

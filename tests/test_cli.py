@@ -112,20 +112,31 @@ def test_evaluate_writes_eval_json_and_a_video(smoke_run):
     assert np.abs(png - decoded[120].astype(int)).mean() < 6.0
 
 
-@pytest.mark.slow
+@pytest.fixture(scope="module")
+def baselines_run(tmp_path_factory):
+    """Both baselines through train.py at smoke size (2 agents), one process, one after the other
+    (``--variant ma2cl,mat``, as bench/gpu_seeds.sh runs them): what a user types, in the fast
+    suite at the price of one process start."""
+    root = tmp_path_factory.mktemp("baselines")
+    p = _train("--agents", "2", "--preset", "cpu-smoke", "--variant", "ma2cl,mat", "--run-dir", str(root / "{variant}"))
+    return root, p
+
+
 @pytest.mark.parametrize("variant", ["ma2cl", "mat"])
-def test_cpu_smoke_baselines(tmp_path, variant):
-    """The two baselines train through train.py at smoke size (2 agents), with
-    their own metrics in the run dir, and their policy export acts."""
-    run_dir = tmp_path / variant
-    p = _train("--agents", "2", "--preset", "cpu-smoke", "--variant", variant, "--run-dir", str(run_dir))
+def test_cpu_smoke_baselines(baselines_run, variant):
+    """Each baseline's run dir holds its own metrics, and its policy export acts."""
+    root, p = baselines_run
     assert p.returncode == 0, p.stderr[-3000:]
-    assert math.isfinite(_finite_return(p.stdout)), p.stdout
+    run_dir = root / variant
+    m = re.search(re.escape(f"{run_dir}: final episode return ") + r"(\S+?);?\s", p.stdout)
+    assert m and math.isfinite(float(m.group(1))), p.stdout[-3000:]
     _check_run_dir(run_dir, variant)
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     if variant == "ma2cl":  # the auxiliary loss near chance (log of B N candidates) at the start
         losses = [r["train/ma2cl_loss"] for r in rows if "train/ma2cl_loss" in r]
         assert len(losses) == 4 and all(0.5 * math.log(126 * 2) < x < 2 * math.log(126 * 2) for x in losses), losses
+    else:  # MAT has no separate critic: its value head is the transformer's
+        assert all("train/grad_norm/transformer" in r for r in rows if "train/value_loss" in r)
     from trvae_jax.checkpoint import load_policy
 
     act = load_policy(str(run_dir))

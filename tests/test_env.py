@@ -65,9 +65,15 @@ def _rollout(env, num_envs, steps, scale, key):
 # Fast: flock at N = 1 and both tasks at N = 4; the rest slow. The tasks differ in rewards and KIN
 # scaling only (their own tests and the fixtures check those); each combination compiles for 15 to
 # 30 s on the 2-core CPU.
+def _slow_combination(task, action, n):
+    """Fast: every layer on Flock at N = 4, PID on both tasks at N = 4 and on Flock at N = 1 (the
+    task changes only the reward and the targets); the rest, 20-25 s each cold, are slow."""
+    return n > 4 or (n == 1 and (task != "flock" or action != "PID")) or (task != "flock" and action != "PID")
+
+
 _COMBINATIONS = [
     pytest.param(task, action, n, id=f"{n}-{action}-{task}",
-                 marks=[pytest.mark.slow] if n > 4 or (n == 1 and task == "leader_follower") else [])
+                 marks=[pytest.mark.slow] if _slow_combination(task, action, n) else [])
     for n in (1, 4, 7, 16) for action in ("PID", "DYN", "RPM") for task in ("flock", "leader_follower")
 ]
 
@@ -163,7 +169,7 @@ def test_hover_rpm_holds_altitude_in_free_flight():
     np.testing.assert_allclose(s.drones.pos, DRONE.init_positions(2), atol=2e-5)
 
 
-@pytest.mark.parametrize("action", ["ONE_D_RPM", "ONE_D_PID"])
+@pytest.mark.parametrize("action", [pytest.param("ONE_D_RPM", marks=pytest.mark.slow), "ONE_D_PID"])
 def test_one_d_flight_is_exactly_vertical_so_kin_has_two_nonzero_entries(action):
     """Equal rotor speeds give zero net torque, so a drone flown by a ONE_D_* layer climbs without
     any rotation: angular velocity exactly 0 (PyBullet's PYB step gives the same: its moment arms
@@ -181,6 +187,7 @@ def test_one_d_flight_is_exactly_vertical_so_kin_has_two_nonzero_entries(action)
     assert set(np.flatnonzero(kin)) == {2, 8}  # z / 5 and v_z
 
 
+@pytest.mark.slow  # an option (backend="jax": no contacts); the closed-form contacts' tests are fast
 def test_mjx_and_jax_backends_agree_in_free_flight():
     # Open-loop RPMs (the closed PID loop is chaotic and would amplify float32 rounding).
     a = jnp.asarray(np.random.default_rng(0).uniform(-0.3, 0.3, (30, 4, 4)), jnp.float32)
@@ -372,6 +379,7 @@ def test_block_contact_solve_matches_mjx_forward(vision_physics):
     assert active > 0  # contacts were being solved
 
 
+@pytest.mark.slow  # an option (solver_loop="fixed"; the default is MJX's while_loop): 4 env programs, 170 s cold
 @pytest.mark.parametrize("landmarks", [True, False])
 def test_fixed_newton_loop_gives_the_while_loops_iterates_with_no_unbounded_loop(landmarks):
     """solver_loop='fixed' runs the block solve's Newton loop as a scan that masks converged envs.
@@ -431,6 +439,9 @@ def _touching_states(env, num_envs=8):
     return s.data.replace(qpos=qpos.reshape(num_envs, -1), qvel=qvel)
 
 
+# slow: MJX's make_constraint and the plan's rows, two programs of their own (120 s cold); the block
+# forward pass against mjx.forward above stays fast
+@pytest.mark.slow
 def test_contact_constraint_equals_mjx_make_constraint(vision_physics):
     """The block plan's contact rows (bodies known statically) equal MJX's make_constraint on
     states where drone-ground, drone-drone, drone-landmark and landmark-ground contacts are all

@@ -49,7 +49,9 @@ class _Env:
         self.rollout = jax.jit(lambda s, acts: jax.lax.scan(body, s, acts))
 
 
-@pytest.fixture(scope="module", params=["mjx", "jax_contacts"])
+# MJX's contacts with sleeping landmarks are slow (50-90 s cold for the module's three tests); the
+# training default, the closed form with them, is fast
+@pytest.fixture(scope="module", params=[pytest.param("mjx", marks=pytest.mark.slow), "jax_contacts"])
 def pair(request):
     return _Env(False, request.param), _Env(True, request.param)
 

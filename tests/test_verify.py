@@ -15,20 +15,34 @@ def _verify(directory, *extra):
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=3000)
 
 
-def test_verify_public_fixtures_float32(fixtures_dir):
-    """Every fixture file, in two processes at once (a regex and its complement, so together they
-    cover every file): the checks are compile-bound and single-threaded, and CI has two cores."""
-    group = r"closed_loop_(pid|dyn)"
+def _verify_in_two_halves(fixtures_dir, group, rest):
+    """The fixture files matching ``group`` and those matching ``rest``, in two processes at once:
+    the checks are compile-bound and single-threaded, and CI has two cores."""
     procs = [subprocess.Popen([sys.executable, "-m", "envs.maqc.verify", str(fixtures_dir), "--only", only], cwd=ROOT,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for only in (group, rf"^(?!{group})")]
+             for only in (group, rest)]
     outs = [p.communicate(timeout=3000) for p in procs]
     for p, (out, err) in zip(procs, outs):
         print(out[-6000:], err[-3000:])
         assert p.returncode == 0, out + err
         assert " 0 failed" in out and "FAIL" not in out
-    rows = sum(int(out.rsplit(" passed,", 1)[0].rsplit("\n", 1)[-1]) for out, _ in outs)
-    assert rows > 100  # both halves ran their checks
+    return [int(out.rsplit(" passed,", 1)[0].rsplit("\n", 1)[-1]) for out, _ in outs]
+
+
+def test_verify_public_fixtures_float32(fixtures_dir):
+    """Every fixture file but the DYN and RPM closed loops (the slow test below): PID's closed loop
+    (the paper's layer) in one process, the physics, camera, controllers, action layers, rewards
+    and constants in the other."""
+    rows = _verify_in_two_halves(fixtures_dir, r"closed_loop_pid", r"^(?!closed_loop_)")
+    assert rows[0] >= 14 and rows[1] >= 70  # both halves ran their checks
+
+
+# slow: about 120 s cold; their action layers (action_layers.npz) and DYN's open-loop physics
+# (physics_*.npz) stay in the fast check above
+@pytest.mark.slow
+def test_verify_closed_loop_dyn_and_rpm_float32(fixtures_dir):
+    rows = _verify_in_two_halves(fixtures_dir, r"closed_loop_dyn", r"closed_loop_rpm")
+    assert min(rows) >= 10
 
 
 # slow: the opt-in closed-form contacts against the fixtures (about 55 s); the default physics' fixtures stay fast
