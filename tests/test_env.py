@@ -65,9 +65,9 @@ def _rollout(env, num_envs, steps, scale, key):
 # Fast: flock at N = 1 and both tasks at N = 4; the rest slow. The tasks differ in rewards and KIN
 # scaling only (their own tests and the fixtures check those); each combination compiles for 15 to
 # 30 s on the 2-core CPU.
-def _slow_combination(task, action, n):
+def _slow_combination(task, action, n):  # each combination compiles its own env (20-25 s cold)
     """Fast: every layer on Flock at N = 4, PID on both tasks at N = 4 and on Flock at N = 1 (the
-    task changes only the reward and the targets); the rest, 20-25 s each cold, are slow."""
+    task changes only the reward and the targets); the rest are slow."""
     return n > 4 or (n == 1 and (task != "flock" or action != "PID")) or (task != "flock" and action != "PID")
 
 
