@@ -19,8 +19,10 @@ def _train(*args, timeout=900):
                           timeout=timeout, env=env)
 
 
-def _finite_return(out: str) -> float:
-    m = re.search(r"final episode return (\S+?);? ", out + " ")
+def _finite_return(out: str, run_dir: Path | None = None) -> float:
+    """The return train.py prints last; with ``run_dir``, that run's line of a several-run process."""
+    prefix = f"{re.escape(str(run_dir))}: " if run_dir is not None else ""
+    m = re.search(prefix + r"final episode return (\S+?);? ", out + " ")
     assert m, out[-2000:]
     return float(m.group(1))
 
@@ -128,15 +130,16 @@ def test_cpu_smoke_baselines(baselines_run, variant):
     root, p = baselines_run
     assert p.returncode == 0, p.stderr[-3000:]
     run_dir = root / variant
-    m = re.search(re.escape(f"{run_dir}: final episode return ") + r"(\S+?);?\s", p.stdout)
-    assert m and math.isfinite(float(m.group(1))), p.stdout[-3000:]
+    assert math.isfinite(_finite_return(p.stdout, run_dir)), p.stdout[-3000:]
     _check_run_dir(run_dir, variant)
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     if variant == "ma2cl":  # the auxiliary loss near chance (log of B N candidates) at the start
         losses = [r["train/ma2cl_loss"] for r in rows if "train/ma2cl_loss" in r]
         assert len(losses) == 4 and all(0.5 * math.log(126 * 2) < x < 2 * math.log(126 * 2) for x in losses), losses
-    else:  # MAT has no separate critic: its value head is the transformer's
-        assert all("train/grad_norm/transformer" in r for r in rows if "train/value_loss" in r)
+    else:  # MAT has no separate critic: its one transformer gets the whole loss's gradient
+        train = [r for r in rows if "train/value_loss" in r]
+        assert all("train/grad_norm/critic" not in r for r in train)
+        assert all(0 < r["train/grad_norm/transformer"] < math.inf for r in train), train
     from trvae_jax.checkpoint import load_policy
 
     act = load_policy(str(run_dir))
