@@ -98,10 +98,10 @@ g_learner() {
 }
 g_baselines() {
   # the minibatch step alone (MA2CL's with its auxiliary step; the paper: MA-TRVAE trains about 20 %
-  # faster than MA2CL), then whole iterations from fresh policies
+  # faster than MA2CL), then whole iterations from fresh policies on the rows' scene (sleeping landmarks)
   run 150 python3 bench/learner_throughput.py --variants trvae,ma2cl,mat,pixels
-  for v in ma2cl mat; do
-    run 70 python3 bench/train_throughput.py --variant "$v" --iters-per-chunk 2 --chunks 2 | tail -2
+  for v in trvae ma2cl mat; do
+    run 100 python3 bench/train_throughput.py --variant "$v" --set env.sleeping_landmarks=true --iters-per-chunk 5 --chunks 3 | tail -1
   done
 }
 g_contacts() {

@@ -41,6 +41,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
+from envs.core import Observation  # noqa: E402
 from trvae_jax import config  # noqa: E402
 from trvae_jax.model import make_model  # noqa: E402
 from trvae_jax.trainer import make_optimizer  # noqa: E402
@@ -53,10 +54,15 @@ def bench(variant, pairs, n, steps=20, repeats=3, precision="fp32", seeds=1, see
     # seed by seed, as the trainer inits (a vmapped init hangs the 2-core CPU: batched LAPACK)
     params = jax.jit(lambda ks: jax.lax.map(lambda k: model.init(k, n), ks))(jax.random.split(jax.random.PRNGKey(0), seeds))
     rng = np.random.default_rng(0)
+    # the stored log-prob's and value's shapes are the model's own (MAT keeps one per action
+    # dimension and one value per agent): read them off its act, as the trainer's rollout stores them
+    obs = Observation(state=None, global_state=None, pixels=jax.ShapeDtypeStruct((pairs, n, 48, 64, 4), jnp.uint8))
+    p0 = jax.tree.map(lambda x: x[0], params)
+    _, logp_shape, value_shape = (x.shape for x in jax.eval_shape(model.act, p0, obs, jax.random.PRNGKey(0)))
+    normal = lambda shape: jnp.asarray(rng.normal(size=(seeds,) + shape), jnp.float32)  # noqa: E731
     batch = dict(pixels=jnp.asarray(rng.integers(0, 256, (seeds, pairs, n, 48, 64, 4), dtype=np.uint8)),
-                 action=jnp.zeros((seeds, pairs, n, 3)), log_prob=jnp.zeros((seeds, pairs, n)) - 2.0,
-                 value=jnp.zeros((seeds, pairs)), target=jnp.asarray(rng.normal(size=(seeds, pairs)), jnp.float32),
-                 advantage=jnp.asarray(rng.normal(size=(seeds, pairs)), jnp.float32))
+                 action=jnp.zeros((seeds, pairs, n, 3)), log_prob=jnp.zeros((seeds,) + logp_shape) - 2.0,
+                 value=jnp.zeros((seeds,) + value_shape), target=normal(value_shape), advantage=normal(value_shape))
     if seeds == 1:  # as the trainer runs one seed: no vmap at all
         params, batch = jax.tree.map(lambda x: x[0], (params, batch))
     aux, rollout = None, None
