@@ -44,7 +44,7 @@ def _episode(env, act):
         return s.drones.pos[0], s.drones.rpy[0]
 
     run = lambda key: episode_returns(lambda obs, k: act(obs), env, key, 1, record=record)  # noqa: E731
-    ret, (pos, rpy) = jax.jit(run)(jax.random.PRNGKey(0))
+    ret, _, (pos, rpy) = jax.jit(run)(jax.random.PRNGKey(0))
     return float(np.asarray(ret)[0]), np.asarray(pos), np.asarray(rpy)
 
 

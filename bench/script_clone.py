@@ -125,7 +125,7 @@ def main(argv=None) -> int:
               f"components at or beyond the box; clone MSE {err:.4f} against the actions' variance "
               f"{float(np.mean(np.var(label, axis=0))):.4f} ({time.time() - t0:.0f} s)", flush=True)
     params = {**runner.train.params, "actor": jax.tree.map(lambda *xs: jnp.stack(xs), *clones)}
-    ev = np.asarray(tr.evaluate(params, jax.random.split(jax.random.PRNGKey(cfg.seed + 10_000), args.seeds))).mean(axis=1)
+    ev = np.asarray(tr.evaluate(params, jax.random.split(jax.random.PRNGKey(cfg.seed + 10_000), args.seeds))[0]).mean(axis=1)
     print("the clones' deterministic returns: " + ", ".join(f"{x:.2f}" for x in ev))
     out = checkpoint.export_policy(args.out, params, cfg, env.action_size)
     print(f"wrote {out}; train from it with --set init_policy={args.out} (and --set env.state_obs={args.state_obs})")

@@ -34,7 +34,11 @@ def _check_run_dir(run_dir: Path, variant: str):
     train = [r for r in rows if "train/value_loss" in r]
     assert [r["iteration"] for r in train] == [1, 2, 3, 4]
     assert all(math.isfinite(r["train/value_loss"]) for r in train)
-    assert any("eval/return" in r and math.isfinite(r["eval/return"]) for r in rows)
+    evals = [r for r in rows if "eval/return" in r]
+    assert evals and all(math.isfinite(r["eval/return"]) for r in evals)
+    for r in evals:  # each drone's term, leader first: they add up to the team return
+        assert len(r["eval/agent_return_seeds"][0]) == cfg["config"]["agents"]
+        assert sum(r["eval/agent_return_seeds"][0]) == pytest.approx(r["eval/return_seeds"][0], rel=1e-5)
     assert (run_dir / "checkpoints" / "4.json").is_file() and (run_dir / "policy" / "policy.json").is_file()
 
 
@@ -100,6 +104,7 @@ def test_evaluate_writes_eval_json_and_a_video(smoke_run):
     # deterministic policy, no observation noise: the 2 episodes are one (test_trainer checks they are equal)
     assert (ev["episodes"], ev["distinct_episodes"], len(ev["returns"])) == (2, 1, 1)
     assert math.isfinite(ev["returns"][0]) and ev["mean"] == ev["iqm"] == pytest.approx(ev["returns"][0])
+    assert sum(ev["agent_returns_mean"]) == pytest.approx(ev["mean"], rel=1e-5)
     with av.open(str(video)) as c:
         decoded = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
     frame = decoded[0]

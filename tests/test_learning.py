@@ -25,8 +25,8 @@ def test_truestate_learns_on_a_short_cpu_config():
     tr = make_train(cfg)
     runner = tr.init_seeds(seed_keys(cfg))
     keys = jax.random.split(jax.random.PRNGKey(123), 1)
-    before = float(np.asarray(tr.evaluate(runner.train.params, keys)).mean())
+    before = float(np.asarray(tr.evaluate(runner.train.params, keys)[0]).mean())
     for _ in range(cfg.num_chunks):
         runner, _ = tr.chunk(runner)
-    after = float(np.asarray(tr.evaluate(runner.train.params, keys)).mean())
+    after = float(np.asarray(tr.evaluate(runner.train.params, keys)[0]).mean())
     assert before < -150 and after > before + 50, (before, after)

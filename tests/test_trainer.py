@@ -326,6 +326,39 @@ def test_deterministic_episodes_are_one_episode():
     assert distinct_episodes(noisy, 10) == 10
 
 
+def test_evaluation_returns_each_agents_term_by_its_closed_form():
+    """The evaluation gives each drone's return beside the team's: the leader's is
+    -sum_t |(0, 0, 1) - p_0|^2 and follower i's -sum_t (z_{i-1} - z_i)^2 (Flock, spec section 8),
+    over the steps before the episode ends, from the episode's positions in NumPy; the trainer's
+    evaluation hands them on, leader first."""
+    from trvae_jax.evaluate import episode_returns
+
+    cfg = _tiny("truestate", agents=3)
+    tr = make_train(cfg)
+    params = tr.init_seeds(seed_keys(cfg)).train.params
+    keys = jax.random.split(jax.random.PRNGKey(5), 1)
+    p0 = jax.tree.map(lambda x: x[0], params)
+    act = lambda obs, k: tr.model.act(p0, obs, k, deterministic=True)[0]  # noqa: E731
+    env = make_env(cfg, auto_reset=False)
+    record = lambda s: (s.drones.pos, s.done)  # noqa: E731
+    team, agents, (pos, done) = jax.jit(lambda k: episode_returns(act, env, k, 1, record=record))(keys[0])
+    agents = np.asarray(agents, np.float64)[0]
+    pos, done = np.asarray(pos, np.float64)[:, 0], np.asarray(done)[:, 0]  # [T, N, 3], [T]
+    counted = np.concatenate([[True], ~np.cumsum(done)[:-1].astype(bool)])  # up to the first done
+    leader = -np.sum(((np.array([0.0, 0.0, 1.0]) - pos[counted, 0]) ** 2).sum(-1))
+    followers = [-np.sum((pos[counted, i - 1, 2] - pos[counted, i, 2]) ** 2) for i in (1, 2)]
+    np.testing.assert_allclose(agents, [leader, *followers], rtol=1e-5, atol=1e-7)
+    assert float(team[0]) == pytest.approx(agents.sum(), rel=1e-5)
+    assert leader < -1.0  # the untrained policy is far from the leader's target: the terms are not all zero
+
+    tr_team, tr_agents = (np.asarray(x, np.float64) for x in tr.evaluate(params, keys))  # [seeds, episodes(, N)]
+    assert tr_team.shape == (1, 1) and tr_agents.shape == (1, 1, 3)
+    # another program (vmapped over seeds): the same episode to rounding; the followers' terms of
+    # a hovering swarm are differences of nearly equal heights, so only the leader's compares
+    assert tr_agents[0, 0, 0] == pytest.approx(leader, rel=1e-4)
+    assert tr_team[0, 0] == pytest.approx(tr_agents[0, 0].sum(), rel=1e-5)
+
+
 @pytest.mark.parametrize("variant, repr_over", [("truestate", {}),
                                                pytest.param("trvae", {"rl_latent": "mean"}, marks=pytest.mark.slow)])
 def test_ppo_ratio_is_one_on_the_first_minibatch(variant, repr_over):

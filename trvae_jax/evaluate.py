@@ -13,6 +13,7 @@ import argparse
 import json
 import os
 import sys
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -25,19 +26,39 @@ def iqm(x: np.ndarray) -> float:
     return float(np.mean(x[lo:hi] if hi > lo else x))
 
 
+def _by_agent(agent_returns) -> str:
+    """'leader -12.3, followers -4.5': agent 0's return and the others' sum (both MAQC tasks)."""
+    a = np.asarray(agent_returns, float)
+    return f"leader {a[0]:.2f}, followers {a[1:].sum():.2f}"
+
+
 def distinct_episodes(env, episodes: int) -> int:
     """How many of ``episodes`` deterministic episodes can differ: 1 when the env uses no
     randomness (every episode from its fixed reset is the same), else all of them."""
     return 1 if env.deterministic_episodes else episodes
 
 
-def episode_returns(act_fn, env, key, num_envs: int, *, axis_name: str | None = None, record=None):
+class Episodes(NamedTuple):
+    """What ``episode_returns`` gives back."""
+
+    returns: Any
+    """f32[E]: each env's team return (the sum over steps of the reward every agent gets)."""
+    agent_returns: Any
+    """f32[E, N]: each agent's own reward term summed over the same steps (MAQC: agent 0 the
+    leader's distance to its target, the others the followers' terms); they sum to ``returns``."""
+    records: Any
+    """What ``record(state)`` kept per step, stacked over time, or None."""
+
+
+def episode_returns(act_fn, env, key, num_envs: int, *, axis_name: str | None = None, record=None) -> Episodes:
     """One episode from reset in each of ``num_envs`` envs, as one ``lax.scan`` (traceable).
 
     The one evaluation loop: the trainer's periodic evaluation and the ``evaluate`` CLI both
     call it. Args: ``act_fn(obs, key) -> actions [E, N, A]``; ``env`` without auto-reset;
     ``axis_name`` an outer vmap axis (seeds) for the env's render decision; ``record(state)``
-    picks what to keep per step. Returns (team returns [E], records stacked over time or None).
+    picks what to keep per step. A step counts while its env has not ended (the step that ends it
+    included). The per-agent returns say which agent's term a return is made of (a plateau of the
+    team return can be the leader's or the followers').
     """
     import jax
     import jax.numpy as jnp
@@ -46,20 +67,21 @@ def episode_returns(act_fn, env, key, num_envs: int, *, axis_name: str | None = 
     s = jax.vmap(env.reset)(jax.random.split(k_env, num_envs))
 
     def step(carry, k):
-        s, ret, alive = carry
+        s, ret, agent_ret, alive = carry
         s = env.step_batch(s, act_fn(s.obs, k), axis_name)
         ret = ret + alive * s.reward[:, 0]
+        agent_ret = agent_ret + alive[:, None] * s.agent_reward
         alive = alive * (1.0 - s.done.astype(ret.dtype))
-        return (s, ret, alive), (record(s) if record is not None else None)
+        return (s, ret, agent_ret, alive), (record(s) if record is not None else None)
 
-    init = (s, jnp.zeros((num_envs,)), jnp.ones((num_envs,)))
-    (_, ret, _), rec = jax.lax.scan(step, init, jax.random.split(k_act, env.episode_steps))
-    return ret, rec
+    init = (s, jnp.zeros((num_envs,)), jnp.zeros((num_envs, env.num_agents)), jnp.ones((num_envs,)))
+    (_, ret, agent_ret, _), rec = jax.lax.scan(step, init, jax.random.split(k_act, env.episode_steps))
+    return Episodes(ret, agent_ret, rec)
 
 
 def rollout(act, env, episodes: int, seed: int = 0, keep_poses: bool = False):
-    """Deterministic episodes of a loaded policy, jitted: team returns [episodes] (and the poses /
-    frames of episode 0 for the video)."""
+    """Deterministic episodes of a loaded policy, jitted: ``Episodes`` (team and per-agent returns
+    [episodes], and the poses / frames of episode 0 for the video)."""
     import jax
 
     def record(s):
@@ -151,15 +173,16 @@ def main(argv=None) -> int:
     distinct = distinct_episodes(env, args.episodes)
     if distinct < args.episodes:
         print(f"the env and the deterministic policy use no randomness: the {args.episodes} episodes are one; running it once")
-    ret, rec = rollout(act_fn, env, distinct, args.seed, keep_poses=bool(args.video or args.still))
-    ret = np.asarray(ret, float)
+    ret, agent_ret, rec = rollout(act_fn, env, distinct, args.seed, keep_poses=bool(args.video or args.still))
+    ret, agent_ret = np.asarray(ret, float), np.asarray(agent_ret, float)
     out = {"run_dir": args.run_dir, "variant": cfg.variant, "task": cfg.task_name, "agents": cfg.agents,
            "episodes": args.episodes, "distinct_episodes": distinct, "episode_steps": env.episode_steps,
-           "returns": ret.tolist(), "mean": float(ret.mean()), "std": float(ret.std()), "iqm": iqm(ret)}
+           "returns": ret.tolist(), "mean": float(ret.mean()), "std": float(ret.std()), "iqm": iqm(ret),
+           "agent_returns_mean": agent_ret.mean(axis=0).tolist()}
     with open(os.path.join(args.run_dir, "eval.json"), "w") as f:
         json.dump(out, f, indent=1)
-    print(f"{args.episodes} deterministic episodes: return {out['mean']:.2f} +- {out['std']:.2f} (IQM {out['iqm']:.2f}); "
-          f"wrote {os.path.join(args.run_dir, 'eval.json')}")
+    print(f"{args.episodes} deterministic episodes: return {out['mean']:.2f} +- {out['std']:.2f} (IQM {out['iqm']:.2f}; "
+          f"{_by_agent(out['agent_returns_mean'])}); wrote {os.path.join(args.run_dir, 'eval.json')}")
     if args.video or args.still:
         pos, quat, lm, pixels = (None if x is None else (tuple(np.asarray(y) for y in x) if isinstance(x, tuple) else np.asarray(x))
                                  for x in rec)

@@ -324,18 +324,21 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
         done = it >= planned
         if cfg.log.eval_every and (done or (it // cfg.log.eval_every) != ((it - per_chunk) // cfg.log.eval_every)):
             te = time.perf_counter()
-            ret = np.asarray(parallel.to_host(evaluate(runner.train.params, eval_keys)))  # [members, episodes]
-            eval_ret = ret.mean(axis=1)
+            ret, agent_ret = (np.asarray(x) for x in parallel.to_host(evaluate(runner.train.params, eval_keys)))
+            eval_ret, agent_ret = ret.mean(axis=1), agent_ret.mean(axis=1)  # [members], [members, N]
             eval_s = time.perf_counter() - te
             for p, board in zip(points, boards):
                 row = {"iteration": it, "env_steps": steps, "eval/return": float(ret[p.members].mean()),
-                       "eval/return_seeds": eval_ret[p.members].tolist(), "eval/seconds": eval_s}
+                       "eval/return_seeds": eval_ret[p.members].tolist(),
+                       "eval/agent_return_seeds": agent_ret[p.members].tolist(), "eval/seconds": eval_s}
                 if main:
                     with open(os.path.join(p.dir, "metrics.jsonl"), "a") as f:
                         f.write(json.dumps(row) + "\n")
                 board.scalars(row)
+            by_agent = agent_ret.mean(axis=0)  # the leader's term, then the followers' (both MAQC tasks)
             say(f"  eval: deterministic return {_fmt(float(ret.mean()))} over {trainer.eval_episodes} distinct episode(s) "
-                f"x {prog.num_seeds} {'member' if sweep else 'seed'}(s)"
+                f"x {prog.num_seeds} {'member' if sweep else 'seed'}(s) (leader {_fmt(float(by_agent[0]))}, "
+                f"followers {_fmt(float(by_agent[1:].sum()))})"
                 + ("" if not sweep else ("; by point: " + " | ".join(
                     f"{os.path.basename(p.dir)} {_fmt(float(ret[p.members].mean()))}" for p in points))))
         # Would one more chunk (its eval and a checkpoint after it) overrun log.time_limit_s?

@@ -72,7 +72,7 @@ class Trainer(NamedTuple):
     model: Model
     init: Callable
     chunk: Callable  # jitted, seeds vmapped
-    evaluate: Callable  # jitted, seeds vmapped
+    evaluate: Callable  # jitted, seeds vmapped: (params, keys) -> returns [S, episodes], per agent [S, episodes, N]
     init_seeds: Callable  # keys [K] (, start groups [K, ...]) -> RunnerState with a leading seed axis
     eval_episodes: int  # episodes per seed of ``evaluate`` (1 where all would be the same)
 
@@ -311,9 +311,10 @@ def make_train(cfg: TrainConfig) -> Trainer:
     eval_env = make_env(cfg, auto_reset=False)
     eval_episodes = distinct_episodes(eval_env, cfg.log.eval_episodes)
 
-    def evaluate_one(params, key):
+    def evaluate_one(params, key):  # -> team returns [episodes], per-agent returns [episodes, N]
         act = lambda obs, k: model.act(params, obs, k, deterministic=True)[0]  # noqa: E731
-        return episode_returns(act, eval_env, key, eval_episodes, axis_name=seed_axis)[0]
+        ep = episode_returns(act, eval_env, key, eval_episodes, axis_name=seed_axis)
+        return ep.returns, ep.agent_returns
 
     # One trace per trainer: a second would be a recompilation (weak types, a changed shape).
     # chex counts traces per call stack, source and name, so every trainer gets its own name.
