@@ -171,14 +171,15 @@ def test_scaling_points_group_a_method_over_numbers_of_drones(tmp_path):
 
 
 def test_cell_figures_split_rows_from_ablations():
-    """Methods with >= ROW_SEEDS seeds are the cell's rows; a fewer-seed one goes to the ablation
-    figure beside the row it varies (the same variant's, with the most of its settings); a cell of
-    ablations only keeps one figure."""
+    """Methods with >= ROW_SEEDS seeds are the cell's rows: the main figure draws those that are
+    Table 1's entries, the other rows go to their own figure beside their variant's entry; a
+    fewer-seed one goes to the ablation figure beside the row it varies (the same variant's, with
+    the most of its settings); a cell of ablations only keeps one figure."""
     def runs(seeds, variant="truestate", action="PID", **over):
         over["env"] = {"backend": "mjx", **over.get("env", {})}  # the naming physics: no backend in the names
         cfg = config.make_config("paper", variant=variant, action=action, **over)
         return [{"cell": report.cell_name(cfg), "method": report.method_name(cfg), "seed": s,
-                 "config": config.to_dict(cfg)} for s in range(seeds)]
+                 "config": config.to_dict(cfg), "complete": True} for s in range(seeds)]
 
     reset = {"env": {"reset_controller": True}}
     ss = (runs(5) + runs(5, **reset) + runs(3, "trvae", **reset) + runs(2, "trvae", repr={"beta2": 1e-4}, **reset)
@@ -186,7 +187,8 @@ def test_cell_figures_split_rows_from_ablations():
           + runs(1, "vae") + runs(1, "ae", action="RPM"))
     rows = report.cell_figures(ss, "flock-PID-n4")
     assert rows == {
-        "": ["truestate", "truestate[env.reset_controller=True]", "trvae[env.reset_controller=True]"],
+        "": ["truestate[env.reset_controller=True]", "trvae[env.reset_controller=True]"],  # Table 1's entries
+        "_rows": ["truestate", "truestate[env.reset_controller=True]"],  # the carry-over beside its entry
         "_ablations": ["truestate", "truestate[env.reset_controller=True,ppo.std_param=exp]",
                        "truestate[env.reset_controller=True]", "truestate[ppo.ent_coef=0.0]",
                        "trvae[env.reset_controller=True,repr.beta2=0.0001]", "trvae[env.reset_controller=True]", "vae"]}

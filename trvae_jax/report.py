@@ -307,10 +307,12 @@ ROW_SEEDS = 3  # a method with this many seeds in a cell is one of its rows; few
 
 def cell_figures(summaries: list[dict], cell: str) -> dict[str, list[str]]:
     """Which methods each of ``cell``'s return figures draws, by file-name suffix: ``""`` the rows
-    (methods with >= ROW_SEEDS seeds, Fig. 5's comparison) and, where the cell has any,
-    ``"_ablations"``: the methods with fewer seeds, each beside the row it varies (the same
-    variant's row with the most of its settings and none it lacks). A cell without rows draws
-    everything in the one figure."""
+    (methods with >= ROW_SEEDS seeds, Fig. 5's comparison); in a Table 1 cell, once it has rows
+    besides its Table 1 entries (``table1_entry``), only those entries, one per method, and
+    ``"_rows"`` the other rows, each beside its variant's entry (the original's controllers, the
+    other physics, an option's row); where the cell has any, ``"_ablations"``: the methods with
+    fewer seeds, each beside the row it varies (the same variant's row with the most of its
+    settings and none it lacks). A cell without rows draws everything in the one figure."""
     seeds: dict[str, set] = {}
     setting: dict[str, tuple[str, frozenset]] = {}
     for s in summaries:
@@ -320,20 +322,34 @@ def cell_figures(summaries: list[dict], cell: str) -> dict[str, list[str]]:
             setting[s["method"]] = (cfg.variant, frozenset(settings(cfg)))
     rows = sorted(m for m, k in seeds.items() if len(k) >= ROW_SEEDS)
     few = sorted(m for m in seeds if m not in rows)
-    if not rows or not few:
+    if not rows:
         return {"": sorted(seeds)}
-    shown = set(few)
-    for m in few:
-        variant, own = setting[m]
-        bases = [r for r in rows if setting[r][0] == variant and setting[r][1] <= own]
-        if bases:
-            shown.add(max(bases, key=lambda r: len(setting[r][1])))
-    return {"": rows, "_ablations": sorted(shown)}
+    out = {"": rows}
+    if cell in TABLE1_CELLS:
+        entries = {v: ss[0]["method"] for _, v in TABLE1_METHODS if (ss := table1_entry(summaries, cell, v))}
+        entries = {v: m for v, m in entries.items() if m in rows}
+        others = [m for m in rows if m not in entries.values()]
+        if entries and others:
+            out[""] = sorted(entries.values())
+            out["_rows"] = sorted(set(others) | {entries[setting[m][0]] for m in others if setting[m][0] in entries})
+    if few:
+        shown = set(few)
+        for m in few:
+            variant, own = setting[m]
+            bases = [r for r in rows if setting[r][0] == variant and setting[r][1] <= own]
+            if bases:
+                shown.add(max(bases, key=lambda r: len(setting[r][1])))
+        out["_ablations"] = sorted(shown)
+    return out
+
+
+FIGURE_TITLES = {"": "", "_rows": " other rows", "_ablations": " ablations"}
 
 
 def plot_cells(summaries: list[dict], out_dir: str) -> list[str]:
     """Fig. 5-style return vs env steps per cell (seed mean, band = std) on a symlog return axis
-    (``_return_axis``): one PNG of the cell's rows, one of its ablations (``cell_figures``)."""
+    (``_return_axis``): one PNG of the cell's rows, one of its other rows and one of its ablations
+    where it has them (``cell_figures``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -353,7 +369,7 @@ def plot_cells(summaries: list[dict], out_dir: str) -> list[str]:
                 grid, m, sd = _mean_band(curves, "env_steps", ykey)
                 _return_curve(ax, grid, m, sd, np.concatenate([c[ykey] for c in curves]), f"{method} ({len(curves)})")
         for ax, title in zip(axes, ("training-episode return", "deterministic eval return")):
-            ax.set_title(f"{cell}{' ablations' if suffix else ''}: {title}")
+            ax.set_title(f"{cell}{FIGURE_TITLES[suffix]}: {title}")
             ax.set_xlabel("env steps")
             _return_axis(ax)
         handles, labels = axes[1].get_legend_handles_labels()
