@@ -38,21 +38,21 @@ def flight_stats(pos: np.ndarray, rpy: np.ndarray, ground: float) -> dict:
 
 
 def _episode(env, act):
-    """One deterministic episode of ``act(obs) -> actions [E, A, k]`` (E = 1): team return, and the
-    positions and Euler angles [T, A, 3]."""
+    """One deterministic episode of ``act(obs) -> actions [E, A, k]`` (E = 1): team return, each
+    agent's return [A], and the positions and Euler angles [T, A, 3]."""
     def record(s):
         return s.drones.pos[0], s.drones.rpy[0]
 
     run = lambda key: episode_returns(lambda obs, k: act(obs), env, key, 1, record=record)  # noqa: E731
-    ret, _, (pos, rpy) = jax.jit(run)(jax.random.PRNGKey(0))
-    return float(np.asarray(ret)[0]), np.asarray(pos), np.asarray(rpy)
+    ret, agents, (pos, rpy) = jax.jit(run)(jax.random.PRNGKey(0))
+    return float(np.asarray(ret)[0]), np.asarray(agents)[0], np.asarray(pos), np.asarray(rpy)
 
 
 def constant_flight(env, value: float, ground: float = 0.05) -> dict:
     """The same env flown with every action component at ``value``."""
     a = jnp.full((1, env.num_agents, env.action_size), value, env.dtype)
-    ret, pos, rpy = _episode(env, lambda obs: jnp.broadcast_to(a, (obs.state.shape[0],) + a.shape[1:]))
-    return {"return": ret, **flight_stats(pos, rpy, ground)}
+    ret, agents, pos, rpy = _episode(env, lambda obs: jnp.broadcast_to(a, (obs.state.shape[0],) + a.shape[1:]))
+    return {"return": ret, "agents": agents, **flight_stats(pos, rpy, ground)}
 
 
 def policy_flight(run_dir: str, ground: float = 0.05) -> tuple[dict, object]:
@@ -62,8 +62,13 @@ def policy_flight(run_dir: str, ground: float = 0.05) -> tuple[dict, object]:
 
     act_fn = load_policy(run_dir)
     env = make_env(act_fn.config, auto_reset=False)
-    ret, pos, rpy = _episode(env, act_fn)
-    return {"return": ret, **flight_stats(pos, rpy, ground)}, env
+    ret, agents, pos, rpy = _episode(env, act_fn)
+    return {"return": ret, "agents": agents, **flight_stats(pos, rpy, ground)}, env
+
+
+def _terms(r: dict) -> str:
+    """The leader's return and the followers' sum, as two table cells."""
+    return f"{r['agents'][0]:.1f} | {r['agents'][1:].sum():.1f}"
 
 
 def main(argv=None) -> int:
@@ -74,19 +79,20 @@ def main(argv=None) -> int:
     missing = [d for d in args.run_dirs if not os.path.isfile(os.path.join(d, "policy", "policy.json"))]
     if missing:
         ap.error(f"no policy/policy.json in {', '.join(missing)} (train.py exports it at the end of a run)")
-    print("| run | team return | drone-steps below %g m | upside down | leader's mean height (m) |" % args.ground)
-    print("| --- | ---: | ---: | ---: | ---: |")
+    print("| run | team return | leader's term | followers' terms | drone-steps below %g m | upside down | "
+          "leader's mean height (m) |" % args.ground)
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     baselines = {}
     for d in args.run_dirs:
         r, env = policy_flight(d, args.ground)
         cfg = env.cfg
         baselines.setdefault((cfg.task, cfg.action), env)
-        print(f"| {d} | {r['return']:.1f} | {100 * r['low']:.0f} % | {100 * r['inverted']:.0f} % | "
+        print(f"| {d} | {r['return']:.1f} | {_terms(r)} | {100 * r['low']:.0f} % | {100 * r['inverted']:.0f} % | "
               f"{r['leader_z']:.3f} |", flush=True)
     for (task, layer), env in baselines.items():
         for value, name in ((0.0, "zero action (hover in place)"), (-1.0, "every component -1 (lands)")):
             r = constant_flight(env, value, args.ground)
-            print(f"| {task} {layer}: {name} | {r['return']:.1f} | {100 * r['low']:.0f} % | "
+            print(f"| {task} {layer}: {name} | {r['return']:.1f} | {_terms(r)} | {100 * r['low']:.0f} % | "
                   f"{100 * r['inverted']:.0f} % | {r['leader_z']:.3f} |", flush=True)
     return 0
 
