@@ -26,15 +26,23 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from envs.maqc import tasks  # noqa: E402
 from trvae_jax.evaluate import episode_returns  # noqa: E402
 
 
-def flight_stats(pos: np.ndarray, rpy: np.ndarray, ground: float) -> dict:
+def flight_stats(pos: np.ndarray, rpy: np.ndarray, ground: float, target=None) -> dict:
     """From one episode's positions and Euler angles [T, A, 3]: the share of drone-steps below
-    ``ground`` m, the share upside down (|roll| or |pitch| > pi/2), the leader's mean height."""
+    ``ground`` m, the share upside down (|roll| or |pitch| > pi/2), the leader's mean height and its
+    position at the end; with
+    the leader's ``target`` (x, y, z), the leader's term split into its (x, y) and height parts
+    (-sum_t of the squared offsets: they add up to the leader's return)."""
     inverted = (np.abs(rpy[..., 0]) > np.pi / 2) | (np.abs(rpy[..., 1]) > np.pi / 2)
-    return {"low": float(np.mean(pos[..., 2] < ground)), "inverted": float(np.mean(inverted)),
-            "leader_z": float(np.mean(pos[:, 0, 2]))}
+    out = {"low": float(np.mean(pos[..., 2] < ground)), "inverted": float(np.mean(inverted)),
+           "leader_z": float(np.mean(pos[:, 0, 2])), "leader_end": tuple(float(x) for x in pos[-1, 0])}
+    if target is not None:
+        off = np.asarray(target, float) - pos[:, 0]
+        out.update(leader_xy=-float(np.sum(off[:, :2] ** 2)), leader_height=-float(np.sum(off[:, 2] ** 2)))
+    return out
 
 
 def _episode(env, act):
@@ -52,7 +60,7 @@ def constant_flight(env, value: float, ground: float = 0.05) -> dict:
     """The same env flown with every action component at ``value``."""
     a = jnp.full((1, env.num_agents, env.action_size), value, env.dtype)
     ret, agents, pos, rpy = _episode(env, lambda obs: jnp.broadcast_to(a, (obs.state.shape[0],) + a.shape[1:]))
-    return {"return": ret, "agents": agents, **flight_stats(pos, rpy, ground)}
+    return {"return": ret, "agents": agents, **flight_stats(pos, rpy, ground, tasks.LEADER_TARGET[env.cfg.task])}
 
 
 def policy_flight(run_dir: str, ground: float = 0.05) -> tuple[dict, object]:
@@ -63,12 +71,16 @@ def policy_flight(run_dir: str, ground: float = 0.05) -> tuple[dict, object]:
     act_fn = load_policy(run_dir)
     env = make_env(act_fn.config, auto_reset=False)
     ret, agents, pos, rpy = _episode(env, act_fn)
-    return {"return": ret, "agents": agents, **flight_stats(pos, rpy, ground)}, env
+    return {"return": ret, "agents": agents, **flight_stats(pos, rpy, ground, tasks.LEADER_TARGET[env.cfg.task])}, env
 
 
 def _terms(r: dict) -> str:
-    """The leader's return and the followers' sum, as two table cells."""
-    return f"{r['agents'][0]:.1f} | {r['agents'][1:].sum():.1f}"
+    """The leader's return (its (x, y) and height parts) and the followers' sum, as two cells."""
+    return f"{r['agents'][0]:.1f} ({r['leader_xy']:.1f} / {r['leader_height']:.1f}) | {r['agents'][1:].sum():.1f}"
+
+
+def _xyz(p) -> str:
+    return "(" + ", ".join(f"{x:.3f}" for x in p) + ")"
 
 
 def main(argv=None) -> int:
@@ -79,21 +91,21 @@ def main(argv=None) -> int:
     missing = [d for d in args.run_dirs if not os.path.isfile(os.path.join(d, "policy", "policy.json"))]
     if missing:
         ap.error(f"no policy/policy.json in {', '.join(missing)} (train.py exports it at the end of a run)")
-    print("| run | team return | leader's term | followers' terms | drone-steps below %g m | upside down | "
-          "leader's mean height (m) |" % args.ground)
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print("| run | team return | leader's term ((x, y) / height) | followers' terms | drone-steps below %g m | upside down | "
+          "leader's mean height (m) | leader at the end (m) |" % args.ground)
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     baselines = {}
     for d in args.run_dirs:
         r, env = policy_flight(d, args.ground)
         cfg = env.cfg
         baselines.setdefault((cfg.task, cfg.action), env)
         print(f"| {d} | {r['return']:.1f} | {_terms(r)} | {100 * r['low']:.0f} % | {100 * r['inverted']:.0f} % | "
-              f"{r['leader_z']:.3f} |", flush=True)
+              f"{r['leader_z']:.3f} | {_xyz(r['leader_end'])} |", flush=True)
     for (task, layer), env in baselines.items():
         for value, name in ((0.0, "zero action (hover in place)"), (-1.0, "every component -1 (lands)")):
             r = constant_flight(env, value, args.ground)
             print(f"| {task} {layer}: {name} | {r['return']:.1f} | {_terms(r)} | {100 * r['low']:.0f} % | "
-                  f"{100 * r['inverted']:.0f} % | {r['leader_z']:.3f} |", flush=True)
+                  f"{100 * r['inverted']:.0f} % | {r['leader_z']:.3f} | {_xyz(r['leader_end'])} |", flush=True)
     return 0
 
 

@@ -73,15 +73,19 @@ def test_policy_flight_baselines_have_their_closed_forms():
         want = -env.episode_steps * (tasks.LEADER_TARGET[task][2] - DRONE.init_z) ** 2
         r = pf.constant_flight(env, 0.0)
         np.testing.assert_allclose(r["return"], want, rtol=1e-4)
+        # the env's leader term against the (x, y) and height parts from the episode's positions
+        np.testing.assert_allclose(r["agents"][0], r["leader_xy"] + r["leader_height"], rtol=1e-4)
         assert r["low"] == 0.0 and r["inverted"] == 0.0
         np.testing.assert_allclose(r["leader_z"], DRONE.init_z, atol=1e-4)
     pos = np.zeros((4, 2, 3))
     pos[:, 0, 2], pos[:, 1, 2] = [0.01, 0.2, 0.3, 0.5], 1.0  # leader below 0.05 m on 1 step of 4
     rpy = np.zeros((4, 2, 3))
     rpy[2:, 1, 0] = 3.0  # the follower rolled over on the last two steps
-    s = pf.flight_stats(pos, rpy, ground=0.05)
+    s = pf.flight_stats(pos, rpy, ground=0.05, target=(0.5, 0.0, 1.0))
     assert (s["low"], s["inverted"]) == (1 / 8, 2 / 8)
     np.testing.assert_allclose(s["leader_z"], 0.2525)
+    np.testing.assert_allclose(s["leader_xy"], -4 * 0.25)
+    np.testing.assert_allclose(s["leader_height"], -(0.99 ** 2 + 0.8 ** 2 + 0.7 ** 2 + 0.5 ** 2))
 
 
 def test_scripted_flight_hover_has_its_closed_form_and_noise_moves_it():
