@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Short GPU measurements in one device call (or after a long run, in what is left of the call):
 #   bash bench/gpu_benches.sh [DEADLINE_S [GROUPS]]
-# GROUPS (quoted, space-separated) picks and orders: cmdbuf replay latency nnls graphs solver members
+# GROUPS (quoted, space-separated) picks and orders: cmdbuf replay rollout latency nnls graphs solver members
 # learner baselines contacts backends (the default, in this order: paper-preset TRVAE iterations
 # with sleeping landmarks under XLA's default CUDA graphs and with its loops and conds in them too;
-# without and with the landmarks' fall replayed; the block solve's Newton loop at the
+# without and with the landmarks' fall replayed; the rollout step on training's physics (env,
+# policy, both; issue 15's <= 1 ms); the block solve's Newton loop at the
 # paper preset's E = 20 (MJX's while_loop against a fixed count; the DYN layer's NNLS under a vmap
 # over seeds; then both loops with XLA's while loops in CUDA graphs), the learner's step at 5
 # seeds vmapped and looped (seeds_learner) and 5 and 40 seeds in one program against one, the
@@ -14,7 +15,7 @@
 # default 580), so that one that hangs cannot eat the call and the last ones are skipped cleanly.
 set -u
 deadline=${1:-580}
-all_groups="cmdbuf replay latency nnls graphs solver members learner baselines contacts backends"
+all_groups="cmdbuf replay rollout latency nnls graphs solver members learner baselines contacts backends"
 groups=${2:-$all_groups}
 for g in $groups; do
   case " $all_groups " in *" $g "*) ;; *) echo "unknown group: $g (the groups: $all_groups)" >&2; exit 2 ;; esac
@@ -58,6 +59,12 @@ g_latency() {
   for o in while fixed; do
     run 80 python3 bench/rollout_latency.py --envs 20 --agents 4 --what physics,physics-lm,env,rollout --env-options solver_loop=$o
   done
+}
+g_rollout() {
+  # issue 15's target, a paper-preset rollout step <= 1 ms, on training's physics (closed-form
+  # contacts, sleeping landmarks), random PID actions: the env step, the policy, the two together
+  run 150 python3 bench/rollout_latency.py --envs 20 --agents 4 --what physics-lm,env,act,rollout \
+    --env-options backend=jax_contacts,sleeping_landmarks=true
 }
 g_nnls() {
   # the DYN layer's exact NNLS alone and under a vmap over 5 seeds (its constant support inverses)

@@ -17,6 +17,7 @@ drawn on the device), timed after a warm-up; the rows split the trainer's rollou
 
     python bench/rollout_latency.py --envs 20 --agents 4
     python bench/rollout_latency.py --what act,act-map --seeds 5
+    python bench/rollout_latency.py --what env,rollout --env-options backend=jax_contacts,sleeping_landmarks=true
 """
 
 from __future__ import annotations
@@ -64,8 +65,10 @@ def main(argv=None):
     e, n, t = args.envs, args.agents, args.steps
     extra = {}
     for item in filter(None, args.env_options.split(",")):
-        k, v = item.split("=")
-        extra[k] = int(v) if v.lstrip("-").isdigit() else v
+        k, sep, v = item.partition("=")
+        if not sep:
+            ap.error(f"--env-options: {item!r} is not key=value")
+        extra[k] = {"true": True, "false": False}.get(v.lower(), int(v) if v.lstrip("-").isdigit() else v)
     dev = jax.devices()[0]
     print(f"# {dev.platform} {dev.device_kind}, jax {jax.__version__}, E={e} N={n} T={t} {extra or ''}", flush=True)
 
