@@ -11,9 +11,10 @@ from trvae_jax import config, report
 STEPS = 80_000  # env steps per iteration of the fake runs
 
 
-def _fake_run(tmp_path, variant="truestate", posterior=None, **over):
+def _fake_run(tmp_path, variant="truestate", posterior=None, agents_from=None, **over):
     """A 2-seed run at the paper's 2M-step budget: training returns -i and -2i at iteration i (seed 1
-    misses the last), evals every 5th; ``posterior``: the posterior loss logged as posterior / i."""
+    misses the last), evals every 5th; ``posterior``: the posterior loss logged as posterior / i;
+    ``agents_from``: the evals from that iteration on also log each drone's return."""
     over["env"] = {"backend": "mjx", **over.get("env", {})}  # the naming physics: no backend in the names
     cfg = config.make_config("paper", variant=variant, num_seeds=2, **over)
     d = tmp_path / "run"
@@ -28,6 +29,8 @@ def _fake_run(tmp_path, variant="truestate", posterior=None, **over):
             rows[-1]["train/posterior_loss"] = posterior / i
         if i % 5 == 0:
             rows.append({"iteration": i, "env_steps": steps, "eval/return_seeds": [-10.0 * i, -20.0 * i]})
+            if agents_from is not None and i >= agents_from:  # each drone's share, leader first (4 drones)
+                rows[-1]["eval/agent_return_seeds"] = [[-6.0 * i, -4.0 * i, 0.0, 0.0], [-12.0 * i, -8.0 * i, 0.0, 0.0]]
     (d / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
     return d
 
@@ -40,6 +43,16 @@ def test_summaries_final_numbers_and_method_names(tmp_path):
     assert s1["final_train_return"] == pytest.approx(np.mean([-46, -48]))  # the missing episode is skipped
     assert s0["final_eval_return"] == -250.0 and s1["final_eval_return"] == -500.0  # evals at >= 90k: iteration 25
     assert s0["commit"] == "abc1234" and s0["card"] == "H100" and len(s0["curve"]["env_steps"]) == 25
+    assert "final_eval_agent_returns" not in s0  # a run from before the per-drone evaluation
+
+
+def test_summaries_keep_each_drones_final_evaluation_return(tmp_path):
+    """A run that logs each drone's evaluation return (from iteration 20 on, as one resumed after
+    the change would) gets their last-10 % means per seed, leader first: the last eval (25) only."""
+    s0, s1 = report.summarize_run(str(_fake_run(tmp_path, agents_from=20)))
+    assert s0["final_eval_agent_returns"] == [-150.0, -100.0, 0.0, 0.0]
+    assert s1["final_eval_agent_returns"] == [-300.0, -200.0, 0.0, 0.0]
+    assert sum(s0["final_eval_agent_returns"]) == s0["final_eval_return"]  # the fake shares add up, as the env's do
 
 
 def test_a_budget_other_than_the_papers_is_its_own_method():

@@ -110,6 +110,10 @@ def summarize_run(run_dir: str) -> list[dict]:
     ev_steps = np.array([r["env_steps"] for r in evals])
     ev = (np.array([r["eval/return_seeds"] for r in evals], float).reshape(len(evals), -1) if evals
           else np.zeros((0, cfg.num_seeds)))  # a run with log.eval_every = 0 has no evaluations
+    # each drone's evaluation return (logged since 82c4fa9; leader first): [evals, seeds, N]
+    by_agent = [r for r in evals if "eval/agent_return_seeds" in r]
+    ag_steps = np.array([r["env_steps"] for r in by_agent])
+    ag = np.array([r["eval/agent_return_seeds"] for r in by_agent], float) if by_agent else None
     wall = np.array([r.get("wall_s", np.nan) for r in train], float)
     post = np.array([r.get("train/posterior_loss", np.nan) for r in train], float)
     # A run resumed on other trees or cards lists each (config.json's segments, in order).
@@ -130,6 +134,8 @@ def summarize_run(run_dir: str) -> list[dict]:
             "commit": commit, "card": card,
             "config": meta["config"], "run_dir": os.path.basename(os.path.normpath(run_dir)),
         }
+        if ag is not None:  # the leader's and each follower's share of the final evaluation return
+            s["final_eval_agent_returns"] = [_final(ag_steps, ag[:, k, i], end) for i in range(ag.shape[2])]
         if np.isfinite(post).any():  # mean over seeds (the logged posterior loss is a seed mean)
             s["posterior_curve"] = dict(zip(("env_steps", "posterior_loss"), _downsample(steps, post)))
         out.append(s)
