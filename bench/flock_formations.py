@@ -31,13 +31,13 @@ from trvae_jax.evaluate import episode_returns  # noqa: E402
 PID_STEP = 0.1  # the PID layer's waypoint is p + 0.1 a (spec maqc.md section 6.3)
 
 
-def formations(n: int) -> dict[str, np.ndarray | None]:
-    """Target heights [n] per formation, by name (None: heights that depend on the start)."""
-    out = {"hover in place": None}
+def formations(z0: np.ndarray) -> dict[str, np.ndarray]:
+    """Target heights [N] per formation, by name, from the drones' start heights ``z0`` [N]."""
+    out = {"hover in place": z0}
     for h in (0.25, 0.3, 0.35, 0.5, 0.75, 1.0):
-        out[f"all at {h:g} m"] = np.full(n, h)
-    out["leader at 1 m, followers in place"] = None  # the followers hold their start height
-    out["leader and follower 1 at 1 m, the rest in place"] = None
+        out[f"all at {h:g} m"] = np.full_like(z0, h)
+    out["leader at 1 m, followers in place"] = np.concatenate([[1.0], z0[1:]])
+    out["leader and follower 1 at 1 m, the rest in place"] = np.concatenate([[1.0, 1.0], z0[2:]])
     return out
 
 
@@ -78,18 +78,13 @@ def main(argv=None) -> int:
     env = envs.make("flock", args.agents, "PID", obs="kin", reset_controller=True)
     n = args.agents
     start = start_positions(env)
-    z0 = start[:, 2]
-    heights = {name: h for name, h in formations(n).items() if h is not None}
-    heights["hover in place"] = z0
-    heights["leader at 1 m, followers in place"] = np.concatenate([[1.0], z0[1:]])
-    heights["leader and follower 1 at 1 m, the rest in place"] = np.concatenate([[1.0, 1.0], z0[2:]])
     fly = make_fly(env, args.max_action)
     bound = "unbounded" if args.max_action is None else f"|a| <= {args.max_action:g}"
     print(f"Flock-PID, N = {n}, one episode of {env.episode_steps} steps, fresh controllers, actions {bound}")
     print("| formation | team return | leader's term | followers' terms | leader's final height (m) |")
     print("| --- | ---: | ---: | ---: | ---: |")
-    for name in formations(n):
-        ret, agents, pos = fly(np.concatenate([start[:, :2], heights[name][:, None]], axis=1))
+    for name, heights in formations(start[:, 2]).items():
+        ret, agents, pos = fly(np.concatenate([start[:, :2], heights[:, None]], axis=1))
         print(f"| {name} | {ret:.1f} | {agents[0]:.1f} | {agents[1:].sum():.1f} | {pos[-1, 0, 2]:.3f} |", flush=True)
     return 0
 

@@ -33,9 +33,8 @@ from trvae_jax.evaluate import episode_returns  # noqa: E402
 def flight_stats(pos: np.ndarray, rpy: np.ndarray, ground: float, target=None) -> dict:
     """From one episode's positions and Euler angles [T, A, 3]: the share of drone-steps below
     ``ground`` m, the share upside down (|roll| or |pitch| > pi/2), the leader's mean height and its
-    position at the end; with
-    the leader's ``target`` (x, y, z), the leader's term split into its (x, y) and height parts
-    (-sum_t of the squared offsets: they add up to the leader's return)."""
+    position at the end; with the leader's ``target`` (x, y, z), the leader's term split into its
+    (x, y) and height parts (-sum_t of the squared offsets: they add up to the leader's return)."""
     inverted = (np.abs(rpy[..., 0]) > np.pi / 2) | (np.abs(rpy[..., 1]) > np.pi / 2)
     out = {"low": float(np.mean(pos[..., 2] < ground)), "inverted": float(np.mean(inverted)),
            "leader_z": float(np.mean(pos[:, 0, 2])), "leader_end": tuple(float(x) for x in pos[-1, 0])}

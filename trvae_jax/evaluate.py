@@ -26,7 +26,7 @@ def iqm(x: np.ndarray) -> float:
     return float(np.mean(x[lo:hi] if hi > lo else x))
 
 
-def _by_agent(agent_returns) -> str:
+def leader_and_followers(agent_returns) -> str:
     """'leader -12.3, followers -4.5': agent 0's return and the others' sum (both MAQC tasks)."""
     a = np.asarray(agent_returns, float)
     return f"leader {a[0]:.2f}, followers {a[1:].sum():.2f}"
@@ -182,7 +182,7 @@ def main(argv=None) -> int:
     with open(os.path.join(args.run_dir, "eval.json"), "w") as f:
         json.dump(out, f, indent=1)
     print(f"{args.episodes} deterministic episodes: return {out['mean']:.2f} +- {out['std']:.2f} (IQM {out['iqm']:.2f}; "
-          f"{_by_agent(out['agent_returns_mean'])}); wrote {os.path.join(args.run_dir, 'eval.json')}")
+          f"{leader_and_followers(out['agent_returns_mean'])}); wrote {os.path.join(args.run_dir, 'eval.json')}")
     if args.video or args.still:
         pos, quat, lm, pixels = (None if x is None else (tuple(np.asarray(y) for y in x) if isinstance(x, tuple) else np.asarray(x))
                                  for x in rec)

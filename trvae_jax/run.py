@@ -26,6 +26,7 @@ from trvae_jax import __version__, parallel
 from trvae_jax import checkpoint as ckpt
 from trvae_jax import config as config_lib
 from trvae_jax import sweep as sweep_lib
+from trvae_jax.evaluate import leader_and_followers
 from trvae_jax.trainer import make_train, seed_keys
 
 
@@ -335,10 +336,8 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
                     with open(os.path.join(p.dir, "metrics.jsonl"), "a") as f:
                         f.write(json.dumps(row) + "\n")
                 board.scalars(row)
-            by_agent = agent_ret.mean(axis=0)  # the leader's term, then the followers' (both MAQC tasks)
             say(f"  eval: deterministic return {_fmt(float(ret.mean()))} over {trainer.eval_episodes} distinct episode(s) "
-                f"x {prog.num_seeds} {'member' if sweep else 'seed'}(s) (leader {_fmt(float(by_agent[0]))}, "
-                f"followers {_fmt(float(by_agent[1:].sum()))})"
+                f"x {prog.num_seeds} {'member' if sweep else 'seed'}(s) ({leader_and_followers(agent_ret.mean(axis=0))})"
                 + ("" if not sweep else ("; by point: " + " | ".join(
                     f"{os.path.basename(p.dir)} {_fmt(float(ret[p.members].mean()))}" for p in points))))
         # Would one more chunk (its eval and a checkpoint after it) overrun log.time_limit_s?
