@@ -206,3 +206,24 @@ def test_cell_figures_split_rows_from_ablations():
                        "truestate[env.reset_controller=True]", "truestate[ppo.ent_coef=0.0]",
                        "trvae[env.reset_controller=True,repr.beta2=0.0001]", "trvae[env.reset_controller=True]", "vae"]}
     assert report.cell_figures(ss, "flock-RPM-n4") == {"": ["ae"]}
+
+
+def test_a_rerun_does_not_replace_a_rows_seed_unasked(tmp_path):
+    """Summaries of the same run (its first commit and card) replace the old ones; another run of
+    the same cell, method and seed (a rerun, here at another commit) stops with an error that
+    names the file, before anything is written, unless replace=True."""
+    root = tmp_path / "results"
+    first = report.summarize_run(str(_fake_run(tmp_path / "a")))
+    paths = report.write_summaries(first, str(root))
+    report.write_summaries(first, str(root))  # the same run again (resumed, or summarised anew): fine
+    rerun_dir = _fake_run(tmp_path / "b")
+    meta = json.loads((rerun_dir / "config.json").read_text())
+    meta["versions"]["git"] = "def5678"
+    (rerun_dir / "config.json").write_text(json.dumps(meta))
+    rerun = report.summarize_run(str(rerun_dir))
+    before = [open(p).read() for p in paths]
+    with pytest.raises(SystemExit, match=r"(?s)seed0\.json holds seed 0 of a run begun at abc1234 on H100.*--replace"):
+        report.write_summaries(rerun, str(root))
+    assert [open(p).read() for p in paths] == before  # neither seed's file was touched
+    report.write_summaries(rerun, str(root), replace=True)
+    assert {json.load(open(p))["commit"] for p in paths} == {"def5678"}

@@ -146,10 +146,29 @@ def _safe(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_.=," else "_" for c in name)
 
 
-def write_summaries(summaries: list[dict], root: str) -> list[str]:
-    paths = []
-    for s in summaries:
-        path = os.path.join(root, s["cell"], f"{_safe(s['method'])}-seed{s['seed']}.json")
+def _origin(s: dict) -> tuple:
+    """Where a seed's run began: its first commit and card (a resumed run appends later ones)."""
+    first = lambda v, sep: v.split(sep)[0] if v else None  # noqa: E731
+    return first(s.get("commit"), "+"), first(s.get("card"), " + ")
+
+
+def write_summaries(summaries: list[dict], root: str, replace: bool = False) -> list[str]:
+    """Write each seed's summary to ``root/CELL/METHOD-seedK.json``. A summary of the same run
+    (the same first commit and card: the run resumed or summarised again) replaces the old one; one
+    of another run of that cell, method and seed (a rerun) only with ``replace``, so that a rerun
+    never overwrites a row's seed unasked. Checks every file before writing any."""
+    paths = [os.path.join(root, s["cell"], f"{_safe(s['method'])}-seed{s['seed']}.json") for s in summaries]
+    clashes = []
+    for s, path in zip(summaries, paths):
+        if os.path.exists(path) and not replace:
+            old = json.load(open(path))
+            if None not in _origin(old) + _origin(s) and _origin(old) != _origin(s):
+                clashes.append(f"{path} holds seed {old['seed']} of a run begun at {' on '.join(_origin(old))} "
+                               f"(run dir {old.get('run_dir')}); this one began at {' on '.join(_origin(s))}")
+    if clashes:
+        raise SystemExit("error: another run's summary is in place:\n  " + "\n  ".join(clashes)
+                         + "\npass --replace to replace it (or add the run under another method or seed)")
+    for s, path in zip(summaries, paths):
         os.makedirs(os.path.dirname(path), exist_ok=True)
         if os.path.exists(path):
             print(f"replacing {path}")
@@ -157,7 +176,6 @@ def write_summaries(summaries: list[dict], root: str) -> list[str]:
         with open(tmp, "w") as f:
             json.dump(s, f, indent=None, separators=(",", ":"))
         os.replace(tmp, path)
-        paths.append(path)
     return paths
 
 
@@ -541,14 +559,16 @@ BEGIN, END = "<!-- report:begin -->", "<!-- report:end -->"
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run_dirs", nargs="*", help="run directories to add (their summaries replace older ones of the "
-                                                "same cell, method and seed)")
+                                                "same run, cell, method and seed)")
+    ap.add_argument("--replace", action="store_true", help="let a summary replace another run's of the same cell, "
+                                                           "method and seed (a rerun)")
     ap.add_argument("--results", default="docs/results", help="folder of the per-seed summaries")
     ap.add_argument("--out", default="docs/results.md", help="markdown file whose report block is rewritten")
     ap.add_argument("--figures", default=None, help="also write the figures (per cell: returns, wall-clock, "
                                                     "posterior loss, beta2; per task-action: drones) into this folder")
     args = ap.parse_args(argv)
     for d in args.run_dirs:
-        for p in write_summaries(summarize_run(d), args.results):
+        for p in write_summaries(summarize_run(d), args.results, replace=args.replace):
             print(f"wrote {p}")
     summaries = load_summaries(args.results)
     if not summaries:
