@@ -27,7 +27,12 @@ echo "commit $(cat .commit 2>/dev/null); $(nvidia-smi --query-gpu=name --format=
 run() {  # run SECONDS CMD...: CMD under a timeout of at most SECONDS, none if no time is left
   local want=$1 left=$((deadline - SECONDS)); shift
   [ "$left" -gt 20 ] || { echo "skipped (no time left): $*"; return; }
-  timeout "$((want < left ? want : left))" "$@" 2>&1 | grep -v warp
+  local limit=$((want < left ? want : left))
+  timeout "$limit" "$@" 2>&1 | grep -v warp
+  local rc=${PIPESTATUS[0]}
+  # last, so that a caller's `| tail -1` shows it: a bench that printed nothing was cut, not silent
+  [ "$rc" -eq 124 ] && echo "timed out after $limit s: $*"
+  return 0
 }
 g_cmdbuf() {
   # XLA:GPU captures runs of kernels in CUDA graphs (command buffers) but by default ends a graph at
@@ -108,7 +113,9 @@ g_baselines() {
   # faster than MA2CL), then whole iterations from fresh policies on the rows' scene (sleeping landmarks)
   run 150 python3 bench/learner_throughput.py --variants trvae,ma2cl,mat,pixels
   for v in trvae ma2cl mat; do
-    run 100 python3 bench/train_throughput.py --variant "$v" --set env.sleeping_landmarks=true --iters-per-chunk 5 --chunks 3 | tail -1
+    # 130 s: a chunk compiles in 40-75 s with a cold XLA cache (MAT 41.5 and 74.3 s, docs/benchmarks.md);
+    # under the 70 s this group gave before, MA2CL's line was cut and nothing came back
+    run 130 python3 bench/train_throughput.py --variant "$v" --set env.sleeping_landmarks=true --iters-per-chunk 5 --chunks 3 | tail -1
   done
 }
 g_contacts() {
