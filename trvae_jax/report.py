@@ -161,7 +161,8 @@ def write_summaries(summaries: list[dict], root: str, replace: bool = False) -> 
     clashes = []
     for s, path in zip(summaries, paths):
         if os.path.exists(path) and not replace:
-            old = json.load(open(path))
+            with open(path) as f:
+                old = json.load(f)
             if None not in _origin(old) + _origin(s) and _origin(old) != _origin(s):
                 clashes.append(f"{path} holds seed {old['seed']} of a run begun at {' on '.join(_origin(old))} "
                                f"(run dir {old.get('run_dir')}); this one began at {' on '.join(_origin(s))}")
