@@ -9,6 +9,7 @@ x N agents (4000 images for N = 4); 20 steps are scanned inside one compiled cal
     python bench/learner_throughput.py --variants trvae --seeds 1,5   # K seeds' steps vmapped, as --num-seeds runs them
     python bench/learner_throughput.py --variants trvae --seeds 5 --seeds-learner vmap,loop   # TrainConfig.seeds_learner
     python bench/learner_throughput.py --variants trvae --anchor given,encoded   # the anchor's posterior given or not
+    python bench/learner_throughput.py --variants trvae --encoder-update joint,separate   # ReprConfig.encoder_update
 
 With ``--seeds K`` the step is ``vmap``-ed over K independent parameter sets and minibatches (the
 trainer's seed axis), and images/s counts all K: per-image cost against K = 1 says what batching
@@ -39,18 +40,20 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-import optax  # noqa: E402
 
 from envs.core import Observation  # noqa: E402
 from trvae_jax import config  # noqa: E402
 from trvae_jax.model import make_model  # noqa: E402
-from trvae_jax.trainer import make_optimizer  # noqa: E402
+from trvae_jax.trainer import apply_grads, make_optimizer, minibatch_grads, optimizer_groups, optimizer_view  # noqa: E402
 
 
-def bench(variant, pairs, n, steps=20, repeats=3, precision="fp32", seeds=1, seeds_learner="vmap", anchor="given"):
-    cfg = config.make_config("paper", variant=variant, agents=n, precision=precision)
+def bench(variant, pairs, n, steps=20, repeats=3, precision="fp32", seeds=1, seeds_learner="vmap", anchor="given",
+          encoder_update="joint"):
+    cfg = config.make_config("paper", variant=variant, agents=n, precision=precision,
+                             repr={"encoder_update": encoder_update})
     model = make_model(cfg, 3)
-    opt = make_optimizer(cfg, model.groups)
+    groups = optimizer_groups(cfg, model)
+    opt = make_optimizer(cfg, groups)
     # seed by seed, as the trainer inits (a vmapped init hangs the 2-core CPU: batched LAPACK)
     params = jax.jit(lambda ks: jax.lax.map(lambda k: model.init(k, n), ks))(jax.random.split(jax.random.PRNGKey(0), seeds))
     rng = np.random.default_rng(0)
@@ -81,10 +84,10 @@ def bench(variant, pairs, n, steps=20, repeats=3, precision="fp32", seeds=1, see
         post = jax.jit(posterior if seeds == 1 else jax.vmap(posterior))(phi_old, batch["pixels"])
         batch = {**batch, "posterior_old": post}
 
-    def one_step(p, o, b, phi, k):
-        (_, m), g = jax.value_and_grad(model.loss, has_aux=True)(p, phi, b, k)
-        u, o = opt.update(g, o, p)
-        return optax.apply_updates(p, u), o, m["total_loss"]
+    def one_step(p, o, b, phi, k):  # the trainer's minibatch step
+        g, m = minibatch_grads(model, groups, p, phi, b, k)
+        p, o = apply_grads(opt, p, o, g)
+        return p, o, m["total_loss"]
 
     def one_aux_step(p, o, a, b, phi, ro, k):  # the PPO step, then the auxiliary task's (the trainer's order)
         k_loss, k_aux = jax.random.split(k)
@@ -106,7 +109,8 @@ def bench(variant, pairs, n, steps=20, repeats=3, precision="fp32", seeds=1, see
         carry = (params, opt_state) if aux is None else (params, opt_state, aux)
         return jax.lax.scan(step, carry, jax.random.split(key, steps))
 
-    init_opt = opt.init if seeds == 1 else jax.vmap(opt.init)
+    init_one = lambda p: opt.init(optimizer_view(p, groups))  # noqa: E731
+    init_opt = init_one if seeds == 1 else jax.vmap(init_one)
     f = jax.jit(run)
     t0 = time.perf_counter()
     c = f.lower(params, init_opt(params), aux, jax.random.PRNGKey(1), batch, rollout).compile()
@@ -135,6 +139,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=20, help="minibatch steps scanned in one timed call")
     ap.add_argument("--repeats", type=int, default=3, help="timed calls (the median is reported)")
     ap.add_argument("--anchor", default="given", help="comma-separated: given, encoded (see the docstring)")
+    ap.add_argument("--encoder-update", default="joint", help="comma-separated: joint, separate (ReprConfig.encoder_update)")
     args = ap.parse_args(argv)
     dev = jax.devices()[0]
     print(f"# device: {dev.platform} {dev.device_kind}, jax {jax.__version__}, N={args.agents}", flush=True)
@@ -145,19 +150,23 @@ def main(argv=None):
     anchors = args.anchor.split(",")
     if set(anchors) - {"given", "encoded"}:
         ap.error(f"--anchor takes given, encoded; got {args.anchor!r}")
-    print("| variant | precision | seeds | seeds learner | anchor | images per step and seed | images/s, all seeds | "
-          "ms per step | compile s |")
-    print("| --- | --- | ---: | --- | --- | ---: | ---: | ---: | ---: |", flush=True)
+    updates = args.encoder_update.split(",")
+    if set(updates) - set(config.ENCODER_UPDATES):
+        ap.error(f"--encoder-update takes {', '.join(config.ENCODER_UPDATES)}; got {args.encoder_update!r}")
+    print("| variant | precision | seeds | seeds learner | anchor | encoder update | images per step and seed | "
+          "images/s, all seeds | ms per step | compile s |")
+    print("| --- | --- | ---: | --- | --- | --- | ---: | ---: | ---: | ---: |", flush=True)
     for v in args.variants.split(","):
         for p in map(int, args.pairs.split(",")):
             for prec in args.precision.split(","):
                 for k in map(int, args.seeds.split(",")):
                     for mode in modes if k > 1 else ["-"]:
-                        for anc in anchors:
+                        for anc, upd in ((a, u) for a in anchors for u in updates):
                             comp, ips, ms = bench(v, p, args.agents, steps=args.steps, repeats=args.repeats,
-                                                  precision=prec, seeds=k, seeds_learner=mode, anchor=anc)
-                            print(f"| {v} | {prec} | {k} | {mode} | {anc} | {p * args.agents} | {ips:,.0f} | {ms:.1f} | "
-                                  f"{comp:.1f} |", flush=True)
+                                                  precision=prec, seeds=k, seeds_learner=mode, anchor=anc,
+                                                  encoder_update=upd)
+                            print(f"| {v} | {prec} | {k} | {mode} | {anc} | {upd} | {p * args.agents} | {ips:,.0f} | "
+                                  f"{ms:.1f} | {comp:.1f} |", flush=True)
 
 
 if __name__ == "__main__":

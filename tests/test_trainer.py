@@ -11,7 +11,20 @@ import pytest
 
 from trvae_jax import checkpoint, config
 from trvae_jax.model import make_model
-from trvae_jax.trainer import encoder_gradients, make_env, make_train, policy_lr_factor, seed_keys, update_keys
+from trvae_jax.trainer import (
+    REPR_GROUP,
+    apply_grads,
+    encoder_gradients,
+    make_env,
+    make_optimizer,
+    make_train,
+    minibatch_grads,
+    optimizer_groups,
+    optimizer_view,
+    policy_lr_factor,
+    seed_keys,
+    update_keys,
+)
 
 
 def _tiny(variant="truestate", **kw):
@@ -47,6 +60,7 @@ def test_paper_preset_is_the_spec_table():
     (dict(ppo={"critic_warmup_iters": -1}), "ppo.critic_warmup_iters must be an integer >= 0"),
     (dict(ppo={"policy_lr_warmup_iters": 1.5}), "ppo.policy_lr_warmup_iters must be an integer >= 0"),
     (dict(variant="mat", ppo={"critic_warmup_iters": 2}), "MAT's critic is part of its one transformer"),
+    (dict(repr={"encoder_update": "sequential"}), "repr.encoder_update must be 'joint' or 'separate'"),
 ])
 def test_validate_names_the_problem(bad, match):
     with pytest.raises(config.ConfigError, match=match):
@@ -110,6 +124,60 @@ def test_gradient_routing(variant):
     if variant == "trvae":  # KL_old = 0 with zero gradient when phi_old = phi (first minibatch)
         m = jax.jit(lambda p: model.loss(p, p["encoder"], batch, key)[1])(params)
         assert float(m["posterior_loss"]) == pytest.approx(0.0, abs=1e-3)
+
+
+def test_separate_encoder_update_steps_each_loss_through_its_own_adam():
+    """repr.encoder_update='separate': the encoder's RL gradient (policy, entropy, value) and its
+    representation gradient each pass their own clip + Adam, and the two updates add. Adam's first
+    step from a fresh state is -lr c / (|c| + eps) per coordinate of the clipped gradient c: the
+    encoder moves by that of g_rl plus that of g_repr (each clipped by its own norm), where the
+    joint update moves it by that of g_rl + g_repr; the other groups step as in the joint update."""
+    cfg = _tiny("trvae", repr={"encoder_update": "separate"})
+    model = make_model(cfg, 3)
+    groups = optimizer_groups(cfg, model)
+    assert groups == model.groups + (REPR_GROUP,)
+    params = model.init(jax.random.PRNGKey(1), 2)
+    phi_old = jax.tree.map(lambda x: x * 1.05, params["encoder"])  # KL_old with a gradient
+    batch, key = _batch("trvae"), jax.random.PRNGKey(2)
+    opt = make_optimizer(cfg, groups)
+    joint_opt = make_optimizer(cfg, model.groups)
+
+    @jax.jit
+    def run(params):
+        grads, _ = minibatch_grads(model, groups, params, phi_old, batch, key)
+        new, _ = apply_grads(opt, params, opt.init(optimizer_view(params, groups)), grads)
+        joint_grads, _ = minibatch_grads(model, model.groups, params, phi_old, batch, key)
+        joint, _ = apply_grads(joint_opt, params, joint_opt.init(params), joint_grads)
+        # the parts, each from its own loss terms (model.loss's metrics), not from the split
+        part = lambda names: jax.grad(lambda e: sum(  # noqa: E731
+            c * model.loss({**params, "encoder": e}, phi_old, batch, key)[1][n] for n, c in names))(params["encoder"])
+        g_rl = part([("policy_loss", 1.0), ("value_loss", cfg.ppo.value_coef)])
+        g_repr = part([("repr_loss", 1.0)])
+        return grads, new, joint, g_rl, g_repr
+
+    grads, new, joint, g_rl, g_repr = run(params)
+    leaves = lambda t: np.concatenate([np.ravel(x) for x in jax.tree.leaves(t)])  # noqa: E731
+    np.testing.assert_allclose(leaves(grads["encoder"]), leaves(g_rl), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(leaves(grads[REPR_GROUP]), leaves(g_repr), rtol=1e-3, atol=1e-6)
+    lr, eps, clip = cfg.repr.encoder_lr, cfg.ppo.adam_eps, cfg.ppo.max_grad_norm
+
+    def first_adam_step(g):  # clip_by_global_norm over the encoder group, then Adam's first step
+        c = g * min(1.0, clip / np.linalg.norm(g))
+        return -lr * c / (np.abs(c) + eps)
+
+    step, step_joint = (leaves(t["encoder"]) - leaves(params["encoder"]) for t in (new, joint))
+    a, b = leaves(g_rl), leaves(g_repr)
+    np.testing.assert_allclose(step, first_adam_step(a) + first_adam_step(b), rtol=2e-3, atol=lr * 1e-3)
+    np.testing.assert_allclose(step_joint, first_adam_step(a + b), rtol=2e-3, atol=lr * 1e-3)
+    assert np.abs(step - step_joint).max() > 0.5 * lr  # where the parts disagree the two updates differ
+    for g in ("actor", "critic", "decoder"):  # the other groups: the joint update's step
+        np.testing.assert_allclose(leaves(new[g]), leaves(joint[g]), rtol=1e-6, atol=1e-9)
+
+
+def test_separate_encoder_update_needs_an_encoder():
+    cfg = _tiny("pixels", repr={"encoder_update": "separate"})
+    with pytest.raises(config.ConfigError, match="variant 'pixels' has no encoder"):
+        optimizer_groups(cfg, make_model(cfg, 3))
 
 
 @pytest.fixture(scope="module")

@@ -25,6 +25,7 @@ from envs.maqc.options import validate as validate_env
 
 TASK_STEPS = {"flock": 2_000_000, "leader_follower": 1_000_000}  # paper Sec. 5.1
 PRECISIONS = ("fp32", "bf16")  # TrainConfig.precision
+ENCODER_UPDATES = ("joint", "separate")  # ReprConfig.encoder_update
 SEEDS_LEARNERS = ("vmap", "loop")  # TrainConfig.seeds_learner
 STD_PARAMS = ("sigmoid", "exp")  # PPOConfig.std_param: networks.GaussianStd
 
@@ -106,6 +107,12 @@ class ReprConfig:
     """'sample' (z = mu + sigma eps, the paper) or 'mean'."""
     recon_target: str = "sac_ae_5bit"
     """'sac_ae_5bit' (SAC+AE's dequantised 5-bit target) or 'unit' (o / 255)."""
+    encoder_update: str = "joint"
+    """'joint': one clip + Adam chain steps the encoder on the sum of the RL and representation
+    gradients (spec §8, one ``jax.grad``); 'separate': the RL losses' gradient (policy, value)
+    and the representation loss's each step it through their own clip + Adam chain, at
+    ``encoder_lr``, and the two updates add (Alg. 1's "Update phi, psi with L_TRVAE" as its own
+    optimiser; docs/results.md says why it is an option)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -519,6 +526,9 @@ def validate(cfg: TrainConfig) -> None:
                           "use seeds_learner='vmap' (the default) with --device-mode members")
     if cfg.repr.rl_latent not in ("sample", "mean"):
         raise ConfigError(f"repr.rl_latent must be 'sample' or 'mean', got {cfg.repr.rl_latent!r}")
+    if cfg.repr.encoder_update not in ENCODER_UPDATES:
+        raise ConfigError(f"repr.encoder_update must be {' or '.join(map(repr, ENCODER_UPDATES))}, "
+                          f"got {cfg.repr.encoder_update!r}")
     if cfg.repr.recon_target not in ("sac_ae_5bit", "unit"):
         raise ConfigError(f"repr.recon_target must be 'sac_ae_5bit' or 'unit', got {cfg.repr.recon_target!r}")
     need = rollout_bytes(cfg)

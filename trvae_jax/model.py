@@ -98,7 +98,8 @@ def ppo_model(cfg: TrainConfig, *, init, policy, critic, features, groups, expor
         return critic(params, obs, key, None)
 
     def loss(params, phi_old, batch, key):
-        """Total minibatch loss L_pi + L_H + c_V L_V + L_repr (spec §7) and its metrics.
+        """Total minibatch loss L_pi + L_H + c_V L_V + L_repr (spec §7) and its metrics (``rl_loss``:
+        the first three, ``repr_loss``: the last).
 
         batch: ``pixels`` [M, N, H, W, C] (or ``state`` [M, N, S], ``global_state`` [M, N, G]),
         ``action`` [M, N, A], ``log_prob`` [M, N], ``value`` [M] (rollout, normalised),
@@ -110,9 +111,11 @@ def ppo_model(cfg: TrainConfig, *, init, policy, critic, features, groups, expor
         ent = jnp.broadcast_to(dist.entropy(std), logp.shape)
         pi_loss, pm = losses.ppo_actor_loss(logp, batch["log_prob"], adv, ent, clip_eps=pc.clip_eps, ent_coef=pc.ent_coef)
         v_loss, vm = losses.value_loss(v, batch["value"], batch["target"], clip_eps=pc.clip_eps, huber_delta=pc.huber_delta)
-        total = pi_loss + pc.value_coef * v_loss + repr_loss
+        rl_loss = pi_loss + pc.value_coef * v_loss
+        total = rl_loss + repr_loss
         m.pop("loss", None)  # the representation loss is reported as repr_loss
-        metrics = {**pm, **vm, **m, "repr_loss": repr_loss, "total_loss": total, "action_std": jnp.mean(std)}
+        metrics = {**pm, **vm, **m, "rl_loss": rl_loss, "repr_loss": repr_loss, "total_loss": total,
+                   "action_std": jnp.mean(std)}
         return total, metrics
 
     return Model(init, act, value, loss, groups, export_groups, posterior, encoder_terms)

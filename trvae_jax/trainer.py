@@ -24,12 +24,13 @@ from flax import struct
 
 import envs
 from trvae_jax import losses
-from trvae_jax.config import TrainConfig, env_config, validate, with_values
+from trvae_jax.config import ConfigError, TrainConfig, env_config, validate, with_values
 from trvae_jax.evaluate import distinct_episodes, episode_returns
 from trvae_jax.model import Model, make_model
 
 _TRAINER_IDS = itertools.count()  # one chex trace counter per trainer (see make_train)
 SEED_AXIS = "seed"  # the vmapped seed axis: the env's render decision is taken over it too
+REPR_GROUP = "encoder_repr"  # the encoder's second optimiser under repr.encoder_update="separate"
 
 
 @struct.dataclass
@@ -99,7 +100,7 @@ def make_optimizer(cfg: TrainConfig, groups: tuple[str, ...],
     pc, rc = cfg.ppo, cfg.repr
     # "transformer": MAT's one network (actor and critic in one), at the actor's rate as MAT's ``lr``
     lrs = {"actor": pc.actor_lr, "critic": pc.critic_lr, "encoder": rc.encoder_lr, "decoder": rc.decoder_lr,
-           "transformer": pc.actor_lr}
+           "transformer": pc.actor_lr, REPR_GROUP: rc.encoder_lr}
     warmup = pc.critic_warmup_iters > 0 or pc.policy_lr_warmup_iters > 0
 
     def chain(group):
@@ -114,6 +115,57 @@ def make_optimizer(cfg: TrainConfig, groups: tuple[str, ...],
 
     labels = lambda params: {g: jax.tree.map(lambda _: g, params[g]) for g in params}  # noqa: E731
     return optax.multi_transform({g: chain(g) for g in groups}, labels)
+
+
+def optimizer_groups(cfg: TrainConfig, model: Model) -> tuple[str, ...]:
+    """The optimiser's groups: the model's, and ``REPR_GROUP`` when the encoder's representation
+    gradient steps through its own chain (``repr.encoder_update == "separate"``)."""
+    if cfg.repr.encoder_update != "separate":
+        return model.groups
+    if "encoder" not in model.groups:
+        raise ConfigError(f"repr.encoder_update='separate' splits a latent variant's encoder update, and variant "
+                          f"{cfg.variant!r} has no encoder (its groups: {', '.join(model.groups)}): use trvae, vae or ae")
+    return model.groups + (REPR_GROUP,)
+
+
+def optimizer_view(params: dict, groups: tuple[str, ...]) -> dict:
+    """``params`` as the optimiser sees them: the encoder twice under a separate update."""
+    return {**params, REPR_GROUP: params["encoder"]} if REPR_GROUP in groups else params
+
+
+def minibatch_grads(model: Model, groups: tuple[str, ...], params, phi_old, batch, key):
+    """(gradients per optimiser group, loss metrics) of one minibatch's total loss.
+
+    Under a separate encoder update (``REPR_GROUP`` in ``groups``) the encoder's gradient is split
+    by loss: ``encoder`` holds the RL losses' part (``rl_loss``: policy, entropy, value),
+    ``REPR_GROUP`` the representation loss's (``repr_loss``); the other groups get the sum (each
+    sees one of the two). Each part is its own gradient, not a difference with the total's: the
+    representation part is orders of magnitude smaller, and a difference would lose it to
+    rounding. The RL part's program holds no decoder, so the split costs one more encoder pass
+    forward and back.
+    """
+    def metric(name):
+        return lambda p: (lambda total, m: (m[name], m))(*model.loss(p, phi_old, batch, key))
+
+    if REPR_GROUP not in groups:
+        (_, metrics), grads = jax.value_and_grad(model.loss, has_aux=True)(params, phi_old, batch, key)
+        return grads, metrics
+    g_rl = jax.grad(lambda p: metric("rl_loss")(p)[0])(params)
+    (_, metrics), g_repr = jax.value_and_grad(metric("repr_loss"), has_aux=True)(params)
+    grads = jax.tree.map(jnp.add, g_rl, g_repr)
+    grads.update({"encoder": g_rl["encoder"], REPR_GROUP: g_repr["encoder"]})
+    return grads, metrics
+
+
+def apply_grads(optimizer: optax.GradientTransformation, params: dict, opt_state, grads: dict):
+    """(params, opt_state) after one optimiser step on ``grads`` (``minibatch_grads``'s groups);
+    the encoder takes the sum of its two chains' updates under a separate update."""
+    updates, opt_state = optimizer.update(grads, opt_state, optimizer_view(params, tuple(grads)))
+    if REPR_GROUP in updates:
+        updates = dict(updates)
+        extra = updates.pop(REPR_GROUP)
+        updates["encoder"] = jax.tree.map(jnp.add, updates["encoder"], extra)
+    return optax.apply_updates(params, updates), opt_state
 
 
 def make_env(cfg: TrainConfig, auto_reset: bool = True):
@@ -139,7 +191,8 @@ def make_train(cfg: TrainConfig) -> Trainer:
     validate(cfg)
     env = make_env(cfg)
     model = make_model(cfg, env.action_size)
-    optimizer = make_optimizer(cfg, model.groups, model.export_groups)
+    opt_groups = optimizer_groups(cfg, model)
+    optimizer = make_optimizer(cfg, opt_groups, model.export_groups)
     pc = cfg.ppo
     e, t, n = pc.num_envs, pc.num_steps, cfg.agents
     m_pairs = pc.minibatch_pairs
@@ -172,7 +225,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, e))
         train = TrainState(
             params=params,
-            opt_state=optimizer.init(params),
+            opt_state=optimizer.init(optimizer_view(params, opt_groups)),
             phi_old=params["encoder"] if has_encoder else None,
             value_norm=losses.value_norm_init(),
             aux=model.auxiliary.init(k_aux, params) if model.auxiliary is not None else None,
@@ -188,7 +241,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         ``cfg.seeds_learner == "loop"`` a vmap over seeds can run it one seed after another."""
         cfg_m = with_values(cfg, hyper)
         model = make_model(cfg_m, env.action_size)
-        optimizer = make_optimizer(cfg_m, model.groups, model.export_groups)
+        optimizer = make_optimizer(cfg_m, opt_groups, model.export_groups)
         pc = cfg_m.ppo
 
         def update_minibatch(train, xs):
@@ -200,12 +253,10 @@ def make_train(cfg: TrainConfig) -> Trainer:
             batch = dict(mb)
             batch["target"] = losses.value_norm_normalize(vn, mb["return"])
             phi_old = train.phi_old if has_encoder else None
-            grad_fn = jax.value_and_grad(model.loss, has_aux=True)
-            (_, metrics), grads = grad_fn(train.params, phi_old, batch, k_loss)
-            for g in model.groups:
+            grads, metrics = minibatch_grads(model, opt_groups, train.params, phi_old, batch, k_loss)
+            for g in opt_groups:
                 metrics[f"grad_norm/{g}"] = optax.global_norm(grads[g])
-            updates, opt_state = optimizer.update(grads, train.opt_state, train.params)
-            params = optax.apply_updates(train.params, updates)
+            params, opt_state = apply_grads(optimizer, train.params, train.opt_state, grads)
             aux = train.aux
             if model.auxiliary is not None:
                 params, aux, aux_metrics = model.auxiliary.update(params, aux, aux_data, k_aux)
