@@ -109,8 +109,8 @@ class ReprConfig:
     """'sac_ae_5bit' (SAC+AE's dequantised 5-bit target) or 'unit' (o / 255)."""
     encoder_update: str = "joint"
     """'joint': one clip + Adam chain steps the encoder on the sum of the RL and representation
-    gradients (spec §8, one ``jax.grad``); 'separate': the RL losses' gradient (policy, value)
-    and the representation loss's each step it through their own clip + Adam chain, at
+    gradients (spec §8, one ``jax.grad``); 'separate': the RL losses' gradient (policy, entropy,
+    value) and the representation loss's each step it through their own clip + Adam chain, at
     ``encoder_lr``, and the two updates add (Alg. 1's "Update phi, psi with L_TRVAE" as its own
     optimiser; docs/results.md says why it is an option)."""
 

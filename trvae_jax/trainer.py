@@ -144,14 +144,20 @@ def minibatch_grads(model: Model, groups: tuple[str, ...], params, phi_old, batc
     rounding. The RL part's program holds no decoder, so the split costs one more encoder pass
     forward and back.
     """
-    def metric(name):
-        return lambda p: (lambda total, m: (m[name], m))(*model.loss(p, phi_old, batch, key))
-
     if REPR_GROUP not in groups:
         (_, metrics), grads = jax.value_and_grad(model.loss, has_aux=True)(params, phi_old, batch, key)
         return grads, metrics
-    g_rl = jax.grad(lambda p: metric("rl_loss")(p)[0])(params)
-    (_, metrics), g_repr = jax.value_and_grad(metric("repr_loss"), has_aux=True)(params)
+
+    def metrics_of(p):
+        return model.loss(p, phi_old, batch, key)[1]
+
+    def repr_part(p):  # (repr_loss, every metric): one forward pass for both
+        m = metrics_of(p)
+        return m["repr_loss"], m
+
+    # without the metrics as an output: what rl_loss does not need (the decoder) leaves its program
+    g_rl = jax.grad(lambda p: metrics_of(p)["rl_loss"])(params)
+    g_repr, metrics = jax.grad(repr_part, has_aux=True)(params)
     grads = jax.tree.map(jnp.add, g_rl, g_repr)
     grads.update({"encoder": g_rl["encoder"], REPR_GROUP: g_repr["encoder"]})
     return grads, metrics
