@@ -172,6 +172,12 @@ def test_separate_encoder_update_steps_each_loss_through_its_own_adam():
     assert np.abs(step - step_joint).max() > 0.5 * lr  # where the parts disagree the two updates differ
     for g in ("actor", "critic", "decoder"):  # the other groups: the joint update's step
         np.testing.assert_allclose(leaves(new[g]), leaves(joint[g]), rtol=1e-6, atol=1e-9)
+    # a critic-first warm-up freezes the encoder through both of its chains
+    warm = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, critic_warmup_iters=1))
+    warm_opt = make_optimizer(warm, groups, model.export_groups)
+    frozen, _ = jax.jit(lambda p, g: apply_grads(warm_opt, p, warm_opt.init(optimizer_view(p, groups)), g))(params, grads)
+    np.testing.assert_array_equal(leaves(frozen["encoder"]), leaves(params["encoder"]))
+    assert np.abs(leaves(frozen["critic"]) - leaves(params["critic"])).max() > 0
 
 
 def test_separate_encoder_update_needs_an_encoder():

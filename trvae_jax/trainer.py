@@ -96,19 +96,21 @@ def make_optimizer(cfg: TrainConfig, groups: tuple[str, ...],
 
     ``policy_groups`` (the model's export groups) follow ``policy_lr_factor`` when the config asks
     for a warm-up; without one every rate is a constant (and the optimiser state has no count).
+    ``REPR_GROUP``, the encoder's second chain, has the encoder's rate and schedule.
     """
     pc, rc = cfg.ppo, cfg.repr
     # "transformer": MAT's one network (actor and critic in one), at the actor's rate as MAT's ``lr``
     lrs = {"actor": pc.actor_lr, "critic": pc.critic_lr, "encoder": rc.encoder_lr, "decoder": rc.decoder_lr,
-           "transformer": pc.actor_lr, REPR_GROUP: rc.encoder_lr}
+           "transformer": pc.actor_lr}
     warmup = pc.critic_warmup_iters > 0 or pc.policy_lr_warmup_iters > 0
 
     def chain(group):
         parts = [optax.clip_by_global_norm(pc.max_grad_norm)]
         if group == "decoder" and rc.decoder_weight_decay:
             parts.append(optax.add_decayed_weights(rc.decoder_weight_decay))
-        lr = lrs[group]
-        if warmup and group in policy_groups:
+        params_of = "encoder" if group == REPR_GROUP else group  # the parameters the chain steps
+        lr = lrs[params_of]
+        if warmup and params_of in policy_groups:
             lr = functools.partial(lambda base, count: base * policy_lr_factor(cfg, count), lr)
         parts.append(optax.adam(lr, b1=0.9, b2=0.999, eps=pc.adam_eps))
         return optax.chain(*parts)
