@@ -178,31 +178,39 @@ def test_sleeping_landmarks_bench_plays_a_run_and_the_replay_takes_the_fall_off_
     assert share["sleep"] < 0.95 and share["replay"] > share["sleep"] + 0.05, share
 
 
-@pytest.mark.slow  # one compiled Flock episode, three formations (about 25 s on the 2-core CPU)
-def test_flock_formations_have_their_closed_forms():
-    """bench/flock_formations.py: hovering in place returns the leader's -(1 - z0)^2 per step and
-    nothing from the followers (one height); a swarm that climbs together keeps the followers'
-    terms at 0; the leader's term does not depend on whether the followers climb with it, and
-    follower 1's term is then -sum_t (z_leader,t - z_1,t)^2 from the episode's own heights."""
+@pytest.mark.slow  # one compiled episode per task, three formations (about 25 s each on the 2-core CPU)
+@pytest.mark.parametrize("task", ["flock", "leader_follower"])
+def test_formations_have_their_closed_forms(task):
+    """bench/formations.py: hovering in place returns the leader's -(g - z0)^2 per step (g its
+    target height) and nothing from the followers (one height); a swarm that climbs together keeps
+    the followers' terms at 0; the leader's term does not depend on whether the followers climb
+    with it, and follower 1's term is then -w sum_t (z_leader,t - z_1,t)^2 from the episode's own
+    heights (w = 1 in flock, where follower 1 follows the leader, 1/N in leader-follower)."""
     import numpy as np
 
     import envs
     from envs.maqc.constants import DRONE
 
-    ff = _bench_module("flock_formations")
-    env = envs.make("flock", 3, "PID", obs="kin", reset_controller=True)
+    ff = _bench_module("formations")
+    goal, w = {"flock": (1.0, 1.0), "leader_follower": (0.5, 1.0 / 3)}[task]
+    env = envs.make(task, 3, "PID", obs="kin", reset_controller=True)
     start = ff.start_positions(env)
     fly = ff.make_fly(env)
     at = lambda z: np.concatenate([start[:, :2], np.asarray(z, float)[:, None]], axis=1)  # noqa: E731
     ret, agents, _ = fly(at(start[:, 2]))
-    np.testing.assert_allclose(ret, -env.episode_steps * (1.0 - DRONE.init_z) ** 2, rtol=1e-4)
+    np.testing.assert_allclose(ret, -env.episode_steps * (goal - DRONE.init_z) ** 2, rtol=1e-4)
     # the drones fly the same heights to float32 rounding (their (x, y) differ): the followers'
-    # terms stay below 1e-3 over the episode, where the leader's is -190 and a 1 cm lag costs 0.024
+    # terms stay below 1e-3 over the episode, where the leader's is -190 (flock) and a 1 cm lag
+    # costs 0.024
     np.testing.assert_allclose(agents[1:], 0.0, atol=1e-3)
-    _, together, _ = fly(at([1.0, 1.0, 1.0]))
+    _, together, _ = fly(at([goal] * 3))
     np.testing.assert_allclose(together[1:], 0.0, atol=1e-3)
     assert together[0] > 0.2 * ret  # climbed: the leader's term is a fraction of the hover's
-    _, alone, pos = fly(at([1.0, start[1, 2], start[2, 2]]))
+    _, alone, pos = fly(at([goal, start[1, 2], start[2, 2]]))
     np.testing.assert_allclose(alone[0], together[0], rtol=1e-4)
-    np.testing.assert_allclose(alone[1], -np.sum((pos[:, 0, 2] - pos[:, 1, 2]) ** 2), rtol=1e-4)
-    np.testing.assert_allclose(alone[2], 0.0, atol=1e-3)
+    np.testing.assert_allclose(alone[1], -w * np.sum((pos[:, 0, 2] - pos[:, 1, 2]) ** 2), rtol=1e-4)
+    if task == "flock":  # follower 2 follows follower 1, which stayed at its own height
+        np.testing.assert_allclose(alone[2], 0.0, atol=1e-3)
+    else:  # every follower follows the leader
+        np.testing.assert_allclose(alone[2], -w * np.sum((pos[:, 0, 2] - pos[:, 2, 2]) ** 2), rtol=1e-4)
+
