@@ -5,9 +5,10 @@
 # installs the wheels, continues runs/NAME if it holds a checkpoint (left by an earlier call on the
 # same warm machine, or carried as runs/carry/NAME.tgz), else starts it; trains until
 # --time-limit SECONDS (a clean stop with a checkpoint); then packs runs/NAME, newest checkpoint
-# only, into $OUT/NAME.tgz, split into NAME.tgz.part-00, -01, ... of 15 MB when larger (the device
-# tool returns files of at most 16 MB: a 5-seed TRVAE run dir packs to about 20 MB). Put the parts
-# (or the one archive) in runs/carry/ here and carry that folder: the next call joins and resumes it.
+# only, as $OUT/NAME.tar.part-NN (bench/run_transfer.py: the device tool returns files of at most
+# 16 MB, and a 5-seed TRVAE run dir packs to about 20 MB). Here, `python3 bench/run_transfer.py
+# unpack FILES --into runs --carry runs/carry` puts it in runs/ and, unfinished, in runs/carry/ as
+# NAME.tgz; carry that folder: the next call resumes it.
 # The GPU's XLA compilation cache travels the same way: the call packs .jax_cache into
 # $OUT/jax-cache-gpu.tgz (when under 15 MB) and unpacks runs/carry/jax-cache-gpu.tgz before training,
 # so that a fresh machine skips XLA's compile of programs an earlier machine compiled (the cache is
@@ -36,10 +37,10 @@ python3 train.py "$@" --run-dir "$dir" "${resume[@]}" --time-limit "$((limit - (
   --set log.keep_checkpoints=1
 rc=$?
 if [ -n "${OUT:-}" ]; then
-  tar czf "$OUT/$name.tgz" -C runs "$name" || exit 1
-  split_large "$OUT/$name.tgz"
   # NO_CACHE_PACK=1: a calling script packs the cache once, after its last call
-  [ -n "${NO_CACHE_PACK:-}" ] || pack_cache "$OUT"
+  extra=(); tmp=$(mktemp -d)
+  [ -n "${NO_CACHE_PACK:-}" ] || { pack_cache "$tmp"; [ -f "$tmp/jax-cache-gpu.tgz" ] && extra=(--extra "$tmp/jax-cache-gpu.tgz"); }
+  python3 bench/run_transfer.py pack "$OUT" --name "$name" "${extra[@]}" "$dir" || exit 1
   ls -la "$OUT"
 fi
 exit $rc

@@ -11,11 +11,10 @@
 # same seeds one after another (docs/benchmarks.md, "commit f0860e7"; the processes' contexts take
 # turns on the card). So rows run with bench/gpu_seeds.sh; this script stays to repeat that
 # measurement, e.g. on another card or with MPS. The wheels and the carried XLA cache are
-# installed once, before the rows start, so that the rows do not race on them. The device tool
-# returns at most 8 files, fewer than the seeds of three rows: the rows' archives
-# (runs/NAME-s<k>.tgz each) come back bundled as $OUT/rows.tar, in 15 MB parts rows.tar.part-00,
-# -01, ... when larger (here: cat the parts | tar x -C runs/gpu), and the cache as
-# $OUT/jax-cache-gpu.tgz. Each row's log is printed when all have ended.
+# installed once, before the rows start, so that the rows do not race on them. The run dirs the
+# rows wrote come back in one bundle, $OUT/rows.tar.part-NN, with the cache if room is left
+# (bench/run_transfer.py; here: python3 bench/run_transfer.py unpack FILES --into runs --carry
+# runs/carry). Each row's log is printed when all have ended.
 # SERIAL=1 runs the rows one after another instead, each with what is left of the one deadline:
 # a queue of rows with different seeds or arguments in one call (two gpu_seeds.sh in a row would
 # each count their deadline from their own start and together overrun the call's limit).
@@ -26,7 +25,9 @@ deadline=$1; shift
 install_wheels || exit 1
 unpack_cache
 out=${OUT:-/tmp/gpu_rows_out}
+mkdir -p "$out"
 logs=$(mktemp -d)
+start_mark=$(mktemp)  # run dirs not written after this (carried in complete) do not go back
 for spec in "$@"; do  # every row checked before any starts
   IFS=';' read -r name seeds _ <<< "$spec"
   [ -n "$name" ] && [ -n "$seeds" ] || { echo "bad row (want 'NAME;SEEDS;TRAIN_ARGS[;VARIANTS]'): $spec" >&2; exit 2; }
@@ -37,17 +38,21 @@ for spec in "$@"; do
   left=$((deadline - 25 - SECONDS))
   if [ -n "${SERIAL:-}" ] && [ "$left" -lt 60 ]; then echo "not started (${left} s left): $name"; continue; fi
   names+=("$name")
-  dir=$out/rows/${name//[\{\}]/}  # flock-pid-{variant}-... -> flock-pid-variant-...
-  mkdir -p "$dir"
   echo "started $name ($seeds${variants:+; $variants}), ${left} s left: $args"
   # shellcheck disable=SC2086  # the row's train.py arguments are words
-  OUT=$dir NO_CACHE_PACK=1 VARIANTS=$variants \
+  NO_PACK_RUNS=1 VARIANTS=$variants \
     bash bench/gpu_seeds.sh "$name" "$left" "$seeds" $args > "$logs/${#names[@]}.log" 2>&1 &
   [ -n "${SERIAL:-}" ] && wait
 done
 wait
 for i in "${!names[@]}"; do echo "==== ${names[$i]}"; grep -v '^-r\|^total\|^d' "$logs/$((i + 1)).log"; done
-find "$out/rows" -name '*.tgz*' -printf '%P %s\n'
-tar cf "$out/rows.tar" -C "$out/rows" . && rm -rf "$out/rows" && split_large "$out/rows.tar"
-pack_cache "$out"
+dirs=()
+for name in "${names[@]}"; do
+  for d in runs/${name//\{variant\}/*}-s*; do
+    [ -d "$d" ] && [ -n "$(find "$d" -newer "$start_mark" -print -quit)" ] && dirs+=("$d")
+  done
+done
+tmp=$(mktemp -d) && pack_cache "$tmp"
+extra=(); [ -f "$tmp/jax-cache-gpu.tgz" ] && extra=(--extra "$tmp/jax-cache-gpu.tgz")
+python3 bench/run_transfer.py pack "$out" --name rows "${extra[@]}" "${dirs[@]}"
 ls -la "$out"

@@ -10,11 +10,12 @@
 # time at 370fa89; docs/benchmarks.md). Each run dir resumes from runs/carry/NAME-s<s>.tgz (or
 # .tgz.part-*) or from an earlier call's checkpoint on the same machine; a complete one costs
 # nothing. The process stops cleanly with a checkpoint DEADLINE_S seconds after this script began
-# (seeds not begun with 30 s left are not started); each seed's run dir comes back as
-# $OUT/NAME-s<s>.tgz, the XLA cache (once, at the end, when there is time) as jax-cache-gpu.tgz.
-# The device tool returns at most 8 files: 7 run dirs and the cache; only the run dirs this call
-# wrote go back (one carried in complete stays out). The wheels are installed once
-# per call (bench/gpu_lib.sh); set NO_CACHE_PACK=1 when a caller packs the cache itself.
+# (seeds not begun with 30 s left are not started). The run dirs this call wrote (not one carried
+# in complete) come back in one bundle, $OUT/NAME.tar.part-NN (bench/run_transfer.py: within the
+# device tool's 8 files and 64 MiB, which other files in $OUT share; what does not fit is named),
+# with the XLA cache if room is left. Here: python3 bench/run_transfer.py unpack FILES --into runs
+# --carry runs/carry. The wheels are installed once per call (bench/gpu_lib.sh); set
+# NO_CACHE_PACK=1 when a caller packs the cache itself, NO_PACK_RUNS=1 when it packs the run dirs.
 set -u
 . bench/gpu_lib.sh
 name=$1 deadline=$2 seeds=$3; shift 3
@@ -40,12 +41,16 @@ vflag=(); [ -n "$variants" ] && vflag=(--variant "${variants// /,}")
 python3 train.py "$@" "${vflag[@]}" --seeds "${seeds// /,}" --run-dir "runs/$name-s{seed}" --resume --time-limit "$left" \
   --set log.keep_checkpoints=1
 rc=$?
-if [ -n "${OUT:-}" ]; then
+if [ -n "${OUT:-}" ] && [ -z "${NO_PACK_RUNS:-}" ]; then
+  dirs=()
   for n in "${names[@]}"; do
-    [ -d "runs/$n" ] && [ -n "$(find "runs/$n" -newer "$start_mark" -print -quit)" ] || continue
-    tar czf "$OUT/$n.tgz" -C runs "$n" && split_large "$OUT/$n.tgz"
+    [ -d "runs/$n" ] && [ -n "$(find "runs/$n" -newer "$start_mark" -print -quit)" ] && dirs+=("runs/$n")
   done
-  [ -z "${NO_CACHE_PACK:-}" ] && [ $((deadline - SECONDS)) -ge 10 ] && pack_cache "$OUT"
+  extra=()
+  if [ -z "${NO_CACHE_PACK:-}" ] && [ $((deadline - SECONDS)) -ge 10 ]; then
+    tmp=$(mktemp -d) && pack_cache "$tmp" && [ -f "$tmp/jax-cache-gpu.tgz" ] && extra=(--extra "$tmp/jax-cache-gpu.tgz")
+  fi
+  python3 bench/run_transfer.py pack "$OUT" --name "${name//\{variant\}/rows}" "${extra[@]}" "${dirs[@]}"
   ls -la "$OUT"
 fi
 exit $rc

@@ -214,3 +214,84 @@ def test_formations_have_their_closed_forms(task):
     else:  # every follower follows the leader
         np.testing.assert_allclose(alone[2], -w * np.sum((pos[:, 0, 2] - pos[:, 2, 2]) ** 2), rtol=1e-4)
 
+
+def _fake_run(root, name, iteration, iterations, ckpt_bytes):
+    """A run dir as train.py leaves it, small: config.json (a budget of ``iterations``),
+    metrics.jsonl up to ``iteration``, and a newest checkpoint of incompressible bytes."""
+    import json
+    import os
+
+    from trvae_jax import config as config_lib
+
+    cfg = config_lib.TrainConfig()
+    cfg = config_lib.TrainConfig(total_steps=iterations * cfg.steps_per_iteration)
+    d = root / name
+    (d / "checkpoints" / str(iteration)).mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps({"config": config_lib.to_dict(cfg)}))
+    (d / "metrics.jsonl").write_text("".join(json.dumps({"iteration": i, "env_steps": i}) + "\n"
+                                             for i in range(1, iteration + 1)))
+    (d / "checkpoints" / f"{iteration}.json").write_text("{}")
+    (d / "checkpoints" / str(iteration) / "data").write_bytes(os.urandom(ckpt_bytes))
+    (d / "policy").mkdir()
+    (d / "policy" / "params").write_bytes(os.urandom(2000))
+    return d
+
+
+def test_run_transfer_fits_the_device_limits_and_merges_without_losing_data(tmp_path, monkeypatch, capsys):
+    """bench/run_transfer.py: with room for less than everything, the complete runs come back
+    without checkpoints and the unfinished ones whole, furthest along first, the rest named as
+    left out; the parts fit the files and bytes $OUT has left; unpack restores the files byte for
+    byte, keeps a newer copy here over an older incoming one, keeps an old copy's checkpoint that
+    the incoming copy lacks, and writes (or removes) the carry archives."""
+    import filecmp
+
+    rt = _bench_module("run_transfer")
+    monkeypatch.setattr(rt, "PART_BYTES", 30_000)
+    monkeypatch.setattr(rt, "MAX_BYTES", 100_000)
+    src = tmp_path / "gpu"
+    src.mkdir()
+    runs = [_fake_run(src, "done-a", 10, 10, 40_000), _fake_run(src, "done-b", 10, 10, 40_000),
+            _fake_run(src, "part-far", 8, 10, 25_000), _fake_run(src, "part-near", 2, 10, 25_000),
+            _fake_run(src, "part-mid", 5, 10, 25_000)]
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "earlier.bin").write_bytes(b"x" * 2_000)  # another script's file: its room is taken
+    assert rt.pack(str(out), [str(d) for d in runs], "rows", None) == 0
+    err = capsys.readouterr().err
+    parts = sorted(p for p in out.iterdir() if p.name.startswith("rows.tar.part-"))
+    assert len(parts) + 1 <= rt.MAX_FILES
+    assert sum(p.stat().st_size for p in out.iterdir()) <= rt.MAX_BYTES
+    assert all(p.stat().st_size <= rt.PART_BYTES for p in parts)
+    # 98 kB left: the two complete runs without checkpoints (~3 kB each), part-far and part-mid
+    # (~28 kB each) fit, part-near does not (it would, taken before the complete runs), nor the
+    # complete runs' 40 kB checkpoints
+    left_out = next(line for line in err.splitlines() if line.startswith("warning: left out")).split(": ")[-1]
+    assert left_out == "part-near", err
+    light = next(line for line in err.splitlines() if "without their checkpoints" in line).split(": ")[-1]
+    assert light == "done-a, done-b", err
+    import shutil
+
+    here = tmp_path / "runs"
+    here.mkdir()
+    _fake_run(here, "other", 3, 10, 100)  # a run the bundle does not hold: untouched
+    _fake_run(here, "part-mid", 3, 10, 100)  # an older copy with a checkpoint: replaced
+    _fake_run(here, "part-far", 9, 10, 100)  # a newer copy: kept
+    carry = tmp_path / "carry"
+    carry.mkdir()
+    (carry / "done-a.tgz").write_bytes(b"stale")
+    assert rt.unpack([str(p) for p in parts], str(here), str(carry)) == 0
+    for name in ("done-a", "done-b"):
+        assert filecmp.cmp(src / name / "metrics.jsonl", here / name / "metrics.jsonl", shallow=False)
+        assert not (here / name / "checkpoints").exists()
+    assert filecmp.cmp(src / "part-mid" / "checkpoints" / "5" / "data", here / "part-mid" / "checkpoints" / "5" / "data",
+                       shallow=False)
+    assert rt.progress(str(here / "part-far"))[0] == 9  # the newer copy here stayed
+    assert not (here / "part-mid.superseded-it3").exists()  # both copies had checkpoints: replaced
+    assert not (here / "part-near").exists() and (here / "other").exists()
+    assert not (carry / "done-a.tgz").exists() and (carry / "part-mid.tgz").exists()
+    # a complete copy without checkpoints over an unfinished one that had one: the old one kept aside
+    shutil.rmtree(here / "done-b")
+    _fake_run(here, "done-b", 4, 10, 100)
+    assert rt.unpack([str(p) for p in parts], str(here), None) == 0
+    assert (here / "done-b.superseded-it4" / "checkpoints" / "4.json").exists()
+    assert rt.progress(str(here / "done-b"))[0] == 10
