@@ -97,10 +97,11 @@ def test_full_state_observation_is_the_papers_twenty_values():
     """env.state_obs='full': after RPM steps its motor speeds are the RPM layer's closed form
     hover (1 + 0.05 a), read as 0.05 a hover / (max - hover); the KIN quantities are the KIN
     observation of the same flight; the quaternion is the state's (unit norm); the angular
-    velocity keeps the magnitude that KIN's unit vector drops."""
+    velocity keeps the magnitude that KIN's unit vector drops. 'kin_rate' is KIN with that
+    angular velocity in place of the unit vector."""
     a = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (3, 4)), jnp.float32)
     obs = {}
-    for kind in ("kin", "full"):
+    for kind in ("kin", "full", "kin_rate"):
         env = envs.make("flock", 3, "RPM", backend="jax", obs="kin", state_obs=kind)
         s = env.reset(KEY)
         for _ in range(3):
@@ -117,6 +118,10 @@ def test_full_state_observation_is_the_papers_twenty_values():
     np.testing.assert_allclose(omega / np.linalg.norm(omega, axis=-1, keepdims=True), kin[:, 9:12], atol=1e-5)
     want = 0.05 * np.asarray(a) * DRONE.hover_rpm / (DRONE.max_rpm - DRONE.hover_rpm)
     np.testing.assert_allclose(full[:, 16:20], want, atol=1e-5)
+    rate, rate_glob = obs["kin_rate"]
+    assert rate.shape == (3, 12) and rate_glob.shape == (3, 36)
+    np.testing.assert_allclose(rate[:, :9], kin[:, :9], atol=1e-6)
+    np.testing.assert_allclose(rate[:, 9:] * 2 * np.pi, np.asarray(s.drones.ang_vel), rtol=1e-5, atol=1e-6)
 
 
 def test_random_actions_hit_the_ground_and_rest_on_it():

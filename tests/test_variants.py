@@ -58,7 +58,7 @@ def test_the_networks_input_shapes_are_the_envs_observation():
         assert getattr(spec, field).shape == (3, *want)
 
 
-@pytest.mark.parametrize("state_obs", ["kin", "full"])
+@pytest.mark.parametrize("state_obs", ["kin", "full", "kin_rate"])
 def test_truestate_nets_are_built_for_the_envs_state_vector(state_obs):
     """The actor's and critic's input widths (their input LayerNorm) are the env's state and
     global-state widths, for either ``env.state_obs``."""

@@ -580,6 +580,8 @@ class MAQCEnv:
         if self.cfg.state_obs == "full":
             state = tasks.full_obs(self.cfg.task, drones.pos, drones.quat, drones.rpy, drones.vel, drones.ang_vel,
                                    drones.last_rpm, self.c)
+        elif self.cfg.state_obs == "kin_rate":
+            state = tasks.kin_rate_obs(self.cfg.task, drones.pos, drones.rpy, drones.vel, drones.ang_vel)
         else:
             state = tasks.kin_obs(self.cfg.task, drones.pos, drones.rpy, drones.vel, drones.ang_vel)
         flat = state.reshape(-1)

@@ -54,8 +54,9 @@ class EnvOptions:
     """Reset the PID controllers on every reset (the original never does)."""
     state_obs: str = "kin"
     """The state vector (``obs.state``, what the state-based variants see): 'kin' (MA2CL's 12-dim
-    KIN: angular velocity as a unit vector, no motor speeds) or 'full' (the paper's 20 values:
-    adds the quaternion, the angular velocity's magnitude and the motor speeds; ``tasks.full_obs``)."""
+    KIN: angular velocity as a unit vector, no motor speeds), 'full' (the paper's 20 values:
+    adds the quaternion, the angular velocity's magnitude and the motor speeds; ``tasks.full_obs``)
+    or 'kin_rate' (KIN with the angular velocity's magnitude kept; ``tasks.kin_rate_obs``)."""
     reward_form: str = "code"
     """'code' (followers compare heights, the default) or 'paper' (eq. 9-12)."""
     jacobian: str = "auto"

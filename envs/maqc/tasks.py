@@ -43,9 +43,10 @@ def agent_rewards(task: str, pos: Array, reward_form: str = "code") -> Array:
 KIN_DIM = 12
 """Length of one drone's KIN observation (position, rpy, velocity, angular velocity)."""
 
-STATE_OBS = ("kin", "full")
+STATE_OBS = ("kin", "full", "kin_rate")
 """The state observation of the state-based variants: 'kin' (MA2CL's 12-dim KIN vector, spec
-§7.2, what the fixtures record) or 'full' (the paper's 20 values, ``full_obs``)."""
+§7.2, what the fixtures record), 'full' (the paper's 20 values, ``full_obs``) or 'kin_rate'
+(KIN with the angular velocity as 'full' has it, ``kin_rate_obs``)."""
 
 FULL_DIM = 20
 """Length of one drone's 'full' observation (position, quaternion, rpy, velocity, angular
@@ -60,7 +61,7 @@ MAX_ANG_VEL = 2 * math.pi
 
 def state_dim(state_obs: str) -> int:
     """Length of one drone's state observation for ``state_obs`` (one of ``STATE_OBS``)."""
-    return {"kin": KIN_DIM, "full": FULL_DIM}[state_obs]
+    return {"kin": KIN_DIM, "full": FULL_DIM, "kin_rate": KIN_DIM}[state_obs]
 
 
 def kin_obs(task: str, pos: Array, rpy: Array, vel: Array, ang_vel: Array) -> Array:
@@ -97,6 +98,19 @@ def full_obs(task: str, pos: Array, quat: Array, rpy: Array, vel: Array, ang_vel
     omega = jnp.clip(ang_vel, -MAX_ANG_VEL, MAX_ANG_VEL) / MAX_ANG_VEL
     motors = (last_rpm - c.hover_rpm) / (c.max_rpm - c.hover_rpm)
     return jnp.concatenate([kin[:, :3], quat, kin[:, 3:9], omega, motors], axis=-1)
+
+
+def kin_rate_obs(task: str, pos: Array, rpy: Array, vel: Array, ang_vel: Array) -> Array:
+    """KIN [A, 12] with its last three values the angular velocity clip(omega, +-MAX_ANG_VEL) /
+    MAX_ANG_VEL, as ``full_obs`` has it, in place of KIN's unit vector omega / |omega|.
+
+    [decision] an ablation between the two state vectors: KIN's unit vector has norm 1 whenever
+    the drone turns at all, so near a hover it is a noise-driven direction at the vector's largest
+    scale, beside the height divided by 5 (docs/results.md, the TrueState section on Leader-PID,
+    says what it does to learning)."""
+    kin = kin_obs(task, pos, rpy, vel, ang_vel)
+    omega = jnp.clip(ang_vel, -MAX_ANG_VEL, MAX_ANG_VEL) / MAX_ANG_VEL
+    return jnp.concatenate([kin[:, :9], omega], axis=-1)
 
 
 def is_done(physics_steps_before: Array, c: CF2X) -> Array:
