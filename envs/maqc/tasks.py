@@ -106,8 +106,8 @@ def kin_rate_obs(task: str, pos: Array, rpy: Array, vel: Array, ang_vel: Array) 
 
     [decision] an ablation between the two state vectors: KIN's unit vector has norm 1 whenever
     the drone turns at all, so near a hover it is a noise-driven direction at the vector's largest
-    scale, beside the height divided by 5 (docs/results.md, the TrueState section on Leader-PID,
-    says what it does to learning)."""
+    scale, beside the height divided by 5 (docs/results.md, "TrueState's state vector", says what
+    it does to learning)."""
     kin = kin_obs(task, pos, rpy, vel, ang_vel)
     omega = jnp.clip(ang_vel, -MAX_ANG_VEL, MAX_ANG_VEL) / MAX_ANG_VEL
     return jnp.concatenate([kin[:, :9], omega], axis=-1)
