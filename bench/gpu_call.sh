@@ -39,7 +39,10 @@ rc=$?
 if [ -n "${OUT:-}" ]; then
   # NO_CACHE_PACK=1: a calling script packs the cache once, after its last call
   extra=(); tmp=$(mktemp -d)
-  [ -n "${NO_CACHE_PACK:-}" ] || { pack_cache "$tmp"; [ -f "$tmp/jax-cache-gpu.tgz" ] && extra=(--extra "$tmp/jax-cache-gpu.tgz"); }
+  if [ -z "${NO_CACHE_PACK:-}" ]; then
+    pack_cache "$tmp"
+    [ -f "$tmp/jax-cache-gpu.tgz" ] && extra=(--extra "$tmp/jax-cache-gpu.tgz")
+  fi
   python3 bench/run_transfer.py pack "$OUT" --name "$name" "${extra[@]}" "$dir" || exit 1
   ls -la "$OUT"
 fi

@@ -103,7 +103,8 @@ def plan(runs: list[dict], free_bytes: int) -> list[dict]:
 
 def pack(out: str, run_dirs: list[str], name: str, extra: str | None) -> int:
     if not re.fullmatch(r"[A-Za-z0-9._-]+", name):
-        raise SystemExit(f"error: --name {name!r}: the device tool returns only names of letters, digits, '.', '_', '-'")
+        raise SystemExit(f"error: --name {name!r}: the device tool returns only names of letters, digits, "
+                         "'.', '_' and '-'")
     os.makedirs(out, exist_ok=True)
     present = [os.path.join(out, f) for f in os.listdir(out) if os.path.isfile(os.path.join(out, f))]
     free_files = MAX_FILES - len(present)

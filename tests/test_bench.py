@@ -283,8 +283,8 @@ def test_run_transfer_fits_the_device_limits_and_merges_without_losing_data(tmp_
     for name in ("done-a", "done-b"):
         assert filecmp.cmp(src / name / "metrics.jsonl", here / name / "metrics.jsonl", shallow=False)
         assert not (here / name / "checkpoints").exists()
-    assert filecmp.cmp(src / "part-mid" / "checkpoints" / "5" / "data", here / "part-mid" / "checkpoints" / "5" / "data",
-                       shallow=False)
+    ckpt = Path("part-mid", "checkpoints", "5", "data")
+    assert filecmp.cmp(src / ckpt, here / ckpt, shallow=False)
     assert rt.progress(str(here / "part-far"))[0] == 9  # the newer copy here stayed
     assert not (here / "part-mid.superseded-it3").exists()  # both copies had checkpoints: replaced
     assert not (here / "part-near").exists() and (here / "other").exists()
