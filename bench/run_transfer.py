@@ -82,7 +82,8 @@ def plan(runs: list[dict], free_bytes: int) -> list[dict]:
     """Choose what goes in: ``runs`` are dicts with name, done (bool), full (bytes of the run dir's
     tgz) and light (bytes without checkpoints, complete runs). Returns the chosen members, each
     {name, checkpoints} in the order of the rule in this module's docstring."""
-    chosen, used = {}, 2 * 1024 + _member_bytes(4096)  # the tar's end blocks and the manifest
+    # the tar's end, padded to tarfile's 10 KiB records, and the manifest (well under 256 B a run)
+    chosen, used = {}, tarfile.RECORDSIZE + _member_bytes(512 + 256 * len(runs))
     def take(r, checkpoints, size):
         nonlocal used
         prev = chosen.get(r["name"])
@@ -209,11 +210,43 @@ def _merge(src: str, into: str, name: str) -> str:
     return f"replaced (iteration {old_it} -> {new_it})"
 
 
+def _members(outer: tarfile.TarFile) -> tuple[list[tuple[str, bytes]], str | None]:
+    """(run name, its tgz bytes) of each whole member, and where the bundle is cut (a part missing
+    or short), or None."""
+    out = []
+    while True:
+        try:
+            m = outer.next()
+            if m is None:
+                return out, None
+            if not m.name.endswith(".tgz"):
+                continue
+            data = outer.extractfile(m).read()
+        except (tarfile.ReadError, EOFError, OSError) as e:
+            return out, str(e)
+        if len(data) != m.size:
+            return out, f"{m.name} holds {len(data)} of its {m.size} bytes"
+        out.append((m.name[:-len(".tgz")], data))
+
+
+def _carry(carry: str, run_dir: str) -> None:
+    """An unfinished run as CARRY/NAME.tgz for the next call; a finished one's archive removed."""
+    os.makedirs(carry, exist_ok=True)
+    arch = os.path.join(carry, os.path.basename(run_dir) + ".tgz")
+    it, total = progress(run_dir)
+    if it < total and has_checkpoint(run_dir):
+        with open(arch, "wb") as f:
+            f.write(_tgz(run_dir, True))
+    elif it >= total and os.path.exists(arch):
+        os.remove(arch)
+
+
 def unpack(files: list[str], into: str, carry: str | None) -> int:
     bundles = _bundles(files)
     if not bundles:
         raise SystemExit("error: no NAME.tar or NAME.tar.part-NN among the files given")
     os.makedirs(into, exist_ok=True)
+    rc = 0
     for key, parts in bundles:
         tmp = tempfile.mkdtemp(dir=into, prefix=".unpack-")
         try:
@@ -222,27 +255,27 @@ def unpack(files: list[str], into: str, carry: str | None) -> int:
                 for p in parts:
                     with open(p, "rb") as f:
                         shutil.copyfileobj(f, g)
-            with tarfile.open(joined) as outer:
-                names = [m.name for m in outer.getmembers() if m.name.endswith(".tgz")]
-                for member in names:
-                    data = outer.extractfile(member).read()
-                    run = member[:-len(".tgz")]
-                    with tarfile.open(fileobj=io.BytesIO(data), mode="r:gz") as inner:
-                        inner.extractall(tmp, filter="data")
-                    msg = _merge(os.path.join(tmp, run), into, run)
-                    print(f"{run}: {msg}")
-                    it, total = progress(os.path.join(into, run))
-                    if carry:
-                        os.makedirs(carry, exist_ok=True)
-                        arch = os.path.join(carry, run + ".tgz")
-                        if it < total and has_checkpoint(os.path.join(into, run)):
-                            with open(arch, "wb") as f:
-                                f.write(_tgz(os.path.join(into, run), True))
-                        elif it >= total and os.path.exists(arch):
-                            os.remove(arch)
+            try:
+                outer = tarfile.open(joined)
+            except tarfile.ReadError as e:
+                print(f"error: {key} from {', '.join(parts)} is not a bundle ({e})", file=sys.stderr)
+                rc = 1
+                continue
+            with outer:
+                members, cut = _members(outer)
+            for run, data in members:
+                with tarfile.open(fileobj=io.BytesIO(data), mode="r:gz") as inner:
+                    inner.extractall(tmp, filter="data")
+                print(f"{run}: {_merge(os.path.join(tmp, run), into, run)}")
+                if carry:
+                    _carry(carry, os.path.join(into, run))
+            if cut:
+                print(f"error: {key} is cut ({cut}): the runs above came in, the rest did not (a part missing?)",
+                      file=sys.stderr)
+                rc = 1
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
-    return 0
+    return rc
 
 
 def main(argv=None) -> int:

@@ -242,12 +242,13 @@ def test_run_transfer_fits_the_device_limits_and_merges_without_losing_data(tmp_
     without checkpoints and the unfinished ones whole, furthest along first, the rest named as
     left out; the parts fit the files and bytes $OUT has left; unpack restores the files byte for
     byte, keeps a newer copy here over an older incoming one, keeps an old copy's checkpoint that
-    the incoming copy lacks, and writes (or removes) the carry archives."""
+    the incoming copy lacks, writes (or removes) the carry archives, and from a bundle cut short
+    takes the whole runs before the cut and fails."""
     import filecmp
 
     rt = _bench_module("run_transfer")
     monkeypatch.setattr(rt, "PART_BYTES", 30_000)
-    monkeypatch.setattr(rt, "MAX_BYTES", 100_000)
+    monkeypatch.setattr(rt, "MAX_BYTES", 110_000)
     src = tmp_path / "gpu"
     src.mkdir()
     runs = [_fake_run(src, "done-a", 10, 10, 40_000), _fake_run(src, "done-b", 10, 10, 40_000),
@@ -255,16 +256,16 @@ def test_run_transfer_fits_the_device_limits_and_merges_without_losing_data(tmp_
             _fake_run(src, "part-mid", 5, 10, 25_000)]
     out = tmp_path / "out"
     out.mkdir()
-    (out / "earlier.bin").write_bytes(b"x" * 2_000)  # another script's file: its room is taken
+    (out / "earlier.bin").write_bytes(b"x" * 8_000)  # another script's file: its room is taken
     assert rt.pack(str(out), [str(d) for d in runs], "rows", None) == 0
     err = capsys.readouterr().err
     parts = sorted(p for p in out.iterdir() if p.name.startswith("rows.tar.part-"))
     assert len(parts) + 1 <= rt.MAX_FILES
     assert sum(p.stat().st_size for p in out.iterdir()) <= rt.MAX_BYTES
     assert all(p.stat().st_size <= rt.PART_BYTES for p in parts)
-    # 98 kB left: the two complete runs without checkpoints (~3 kB each), part-far and part-mid
-    # (~28 kB each) fit, part-near does not (it would, taken before the complete runs), nor the
-    # complete runs' 40 kB checkpoints
+    # 102 kB left, 13 kB of it the tar's end and manifest: the two complete runs without
+    # checkpoints (~4 kB each), part-far and part-mid (~29 kB each) fit, part-near does not (it
+    # would, taken before the complete runs), nor the complete runs' 40 kB checkpoints
     left_out = next(line for line in err.splitlines() if line.startswith("warning: left out")).split(": ")[-1]
     assert left_out == "part-near", err
     light = next(line for line in err.splitlines() if "without their checkpoints" in line).split(": ")[-1]
@@ -295,3 +296,6 @@ def test_run_transfer_fits_the_device_limits_and_merges_without_losing_data(tmp_
     assert rt.unpack([str(p) for p in parts], str(here), None) == 0
     assert (here / "done-b.superseded-it4" / "checkpoints" / "4.json").exists()
     assert rt.progress(str(here / "done-b"))[0] == 10
+    # a bundle without its last part: the runs before the cut come in, and the call says it failed
+    assert rt.unpack([str(p) for p in parts[:-1]], str(tmp_path / "cut"), None) == 1
+    assert (tmp_path / "cut" / "done-a").exists() and not (tmp_path / "cut" / "part-mid").exists()
