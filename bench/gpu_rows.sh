@@ -48,7 +48,7 @@ wait
 for i in "${!names[@]}"; do echo "==== ${names[$i]}"; grep -v '^-r\|^total\|^d' "$logs/$((i + 1)).log"; done
 dirs=()
 for name in "${names[@]}"; do
-  for d in runs/${name//\{variant\}/*}-s*; do
+  for d in runs/${name//\{variant\}/*}-s[0-9]*; do
     [ -d "$d" ] && [ -n "$(find "$d" -newer "$start_mark" -print -quit)" ] && dirs+=("$d")
   done
 done

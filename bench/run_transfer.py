@@ -111,7 +111,7 @@ def pack(out: str, run_dirs: list[str], name: str, extra: str | None) -> int:
     free_files = MAX_FILES - len(present)
     free_bytes = MAX_BYTES - sum(os.path.getsize(f) for f in present)
     runs, blobs = [], {}  # blobs: name -> (tgz with checkpoints, tgz without: the same for unfinished runs)
-    for d in run_dirs:
+    for d in dict.fromkeys(os.path.normpath(d) for d in run_dirs):  # each run once
         it, total = progress(d)
         n = os.path.basename(os.path.normpath(d))
         full = _tgz(d, True)
