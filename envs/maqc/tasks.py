@@ -94,10 +94,9 @@ def full_obs(task: str, pos: Array, quat: Array, rpy: Array, vel: Array, ang_vel
     MAX_ANG_VEL, where KIN keeps only its direction; the last physics step's motor speeds as
     (rpm - hover) / (max - hover), 0 at the hover and 1 at the maximum.
     """
-    kin = kin_obs(task, pos, rpy, vel, ang_vel)
-    omega = jnp.clip(ang_vel, -MAX_ANG_VEL, MAX_ANG_VEL) / MAX_ANG_VEL
+    rate = kin_rate_obs(task, pos, rpy, vel, ang_vel)  # KIN with omega's magnitude
     motors = (last_rpm - c.hover_rpm) / (c.max_rpm - c.hover_rpm)
-    return jnp.concatenate([kin[:, :3], quat, kin[:, 3:9], omega, motors], axis=-1)
+    return jnp.concatenate([rate[:, :3], quat, rate[:, 3:], motors], axis=-1)
 
 
 def kin_rate_obs(task: str, pos: Array, rpy: Array, vel: Array, ang_vel: Array) -> Array:
