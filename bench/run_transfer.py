@@ -38,6 +38,7 @@ import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from trvae_jax import checkpoint  # noqa: E402
 from trvae_jax import config as config_lib  # noqa: E402
 
 MAX_FILES = 8  # the device tool's limits on what comes back from $OUT
@@ -60,8 +61,7 @@ def progress(run_dir: str) -> tuple[int, int]:
 
 
 def has_checkpoint(run_dir: str) -> bool:
-    root = os.path.join(run_dir, "checkpoints")
-    return os.path.isdir(root) and any(re.fullmatch(r"\d+\.json", f) for f in os.listdir(root))
+    return checkpoint.latest(run_dir) is not None  # a complete one: what --resume would load
 
 
 def _tgz(run_dir: str, checkpoints: bool) -> bytes:
