@@ -49,14 +49,17 @@ MANIFEST = "manifest.json"
 
 def progress(run_dir: str) -> tuple[int, int]:
     """(last logged iteration, the run's number of iterations) of a run dir."""
-    with open(os.path.join(run_dir, "config.json")) as f:
-        cfg = config_lib.from_dict(json.load(f)["config"])
-    last = 0
-    path = os.path.join(run_dir, "metrics.jsonl")
-    if os.path.exists(path):
-        for line in open(path):
-            if line.strip():
-                last = max(last, int(json.loads(line).get("iteration", 0)))
+    try:
+        with open(os.path.join(run_dir, "config.json")) as f:
+            cfg = config_lib.from_dict(json.load(f)["config"])
+        last = 0
+        path = os.path.join(run_dir, "metrics.jsonl")
+        if os.path.exists(path):
+            for line in open(path):
+                if line.strip():
+                    last = max(last, int(json.loads(line).get("iteration", 0)))
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SystemExit(f"error: {run_dir} is not a readable run dir (config.json, metrics.jsonl): {e!r}") from None
     return last, cfg.num_iterations
 
 
