@@ -227,3 +227,15 @@ def test_a_rerun_does_not_replace_a_rows_seed_unasked(tmp_path):
     assert [open(p).read() for p in paths] == before  # neither seed's file was touched
     report.write_summaries(rerun, str(root), replace=True)
     assert {json.load(open(p))["commit"] for p in paths} == {"def5678"}
+
+
+def test_readings_of_final_episode_reward(tmp_path):
+    """The four readings of a Table 1 entry, from the fake run's closed forms: evals -10i and -20i
+    at i = 5, 10, ..., 25, so the last is -250 / -500 and the best (i = 5) -50 / -100."""
+    summaries = report.summarize_run(str(_fake_run(tmp_path, env={"reset_controller": True})))
+    r = report._readings(summaries)
+    assert r["eval, last"] == [-250.0, -500.0] and r["eval, best"] == [-50.0, -100.0]
+    assert r["train, last 10 %"] == pytest.approx([-24.0, -47.0])
+    row = [line for line in report.render_readings(summaries).splitlines() if "| flock-PID-n4 |" in line]
+    assert len(row) == 1 and row[0].startswith("| flock-PID-n4 | MAPPO (TrueState) | 2 |")
+    assert "| -35.50 ± 11.50 | -375.00 ± 125.00 | -375.00 ± 125.00 | -75.00 ± 25.00 | -22.90 ± 0.96 |" in row[0]

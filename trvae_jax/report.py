@@ -557,6 +557,38 @@ def plot_extra(summaries: list[dict], out_dir: str) -> list[str]:
 BEGIN, END = "<!-- report:begin -->", "<!-- report:end -->"
 
 
+READINGS = ("train, last 10 %", "eval, last 10 %", "eval, last", "eval, best")
+
+
+def _readings(ss: list[dict]) -> dict[str, list[float]]:
+    """Per seed, four readings of "final episode reward" (spec §9 leaves it open): the last 10 % of
+    training's episodes and of the evaluations (the report's two), the last evaluation, and the
+    best evaluation of the run (the most generous reading)."""
+    evals = [s.get("eval_curve", {}).get("eval_return") or [] for s in ss]
+    return dict(zip(READINGS, ([s["final_train_return"] for s in ss], [s["final_eval_return"] for s in ss],
+                               [e[-1] if e else float("nan") for e in evals],
+                               [max(_finite(e)) if _finite(e) else float("nan") for e in evals])))
+
+
+def render_readings(summaries: list[dict]) -> str:
+    """Markdown: every Table 1 entry that was run under the four readings of ``_readings`` (seed
+    mean ± std), beside the paper's value, so that which reading could give the paper's numbers
+    shows at a glance. The evaluation curves keep every evaluation of a run with at most
+    ``MAX_POINTS`` of them (a paper-budget run has 100 or 50), else the down-sampled ones."""
+    lines = ["| cell | method | seeds | " + " | ".join(READINGS) + " | paper |",
+             "| --- | --- | ---: | " + " | ".join("---:" for _ in READINGS) + " | ---: |"]
+    for cell in TABLE1_CELLS:
+        for title, variant in TABLE1_METHODS:
+            ss = table1_entry(summaries, cell, variant)
+            if not ss:
+                continue
+            r = _readings(ss)
+            p = PAPER.get(cell, {}).get(variant)
+            paper = "not transcribed" if p is None else (f"{p[0]:.2f} ± {p[1]:.2f}" if p[1] else f"{p[0]:.2f}")
+            lines.append(f"| {cell} | {title} | {len(ss)} | " + " | ".join(_ms(r[n]) for n in READINGS) + f" | {paper} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run_dirs", nargs="*", help="run directories to add (their summaries replace older ones of the "
@@ -575,8 +607,10 @@ def main(argv=None) -> int:
     if not summaries:
         print(f"error: no summaries in {args.results}", file=sys.stderr)
         return 2
-    table = (render_table1(summaries) + "\nEvery (cell, method) with its evaluation reading, commits and cards:\n\n"
-             + render(summaries))
+    table = (render_table1(summaries)
+             + "\nThe same entries under four readings of \"final episode reward\" (seed mean ± std; spec §9):\n\n"
+             + render_readings(summaries)
+             + "\nEvery (cell, method) with its evaluation reading, commits and cards:\n\n" + render(summaries))
     text = open(args.out).read() if os.path.exists(args.out) else f"# Results\n\n{BEGIN}\n{END}\n"
     if BEGIN not in text or END not in text:
         print(f"error: {args.out} has no {BEGIN} ... {END} block to rewrite", file=sys.stderr)
