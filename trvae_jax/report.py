@@ -196,6 +196,13 @@ def _ms(x: list[float]) -> str:
     return f"{x.mean():.2f} ± {x.std():.2f}" if len(x) > 1 else f"{x[0]:.2f}"
 
 
+def _paper_text(paper: tuple | None) -> str:
+    """A ``PAPER`` entry as the tables print it: mean ± std, the mean alone, or "not transcribed"."""
+    if paper is None:
+        return "not transcribed"
+    return f"{paper[0]:.2f} ± {paper[1]:.2f}" if paper[1] else f"{paper[0]:.2f}"
+
+
 def render(summaries: list[dict]) -> str:
     """Markdown: one table row per (cell, method) with ours beside the paper's."""
     lines = ["| cell | method | seeds | env steps | training-episode return (last 10 %) | deterministic eval "
@@ -208,7 +215,7 @@ def render(summaries: list[dict]) -> str:
         tr = [s["final_train_return"] for s in ss]
         ev = [s["final_eval_return"] for s in ss]
         paper = PAPER.get(cell, {}).get(ss[0]["variant"])  # the paper's method, whatever our options
-        paper_txt = "not transcribed" if paper is None else (f"{paper[0]:.2f} ± {paper[1]:.2f}" if paper[1] else f"{paper[0]:.2f}")
+        paper_txt = _paper_text(paper)
         dist = "n/a"
         if paper and paper[1]:
             parts = []
@@ -293,10 +300,40 @@ def render_table1(summaries: list[dict]) -> str:
         for _, variant in TABLE1_METHODS:
             ss = table1_entry(summaries, cell, variant)
             ours.append(_entry(ss) if ss else "not run")
-            p = PAPER.get(cell, {}).get(variant)
-            paper.append("not transcribed" if p is None else (f"{p[0]:.2f} ± {p[1]:.2f}" if p[1] else f"{p[0]:.2f}"))
+            paper.append(_paper_text(PAPER.get(cell, {}).get(variant)))
         lines.append(f"| {cell} | ours | " + " | ".join(ours) + " |")
         lines.append("| | paper | " + " | ".join(paper) + " |")
+    return "\n".join(lines) + "\n"
+
+
+READINGS = ("train, last 10 %", "eval, last 10 %", "eval, last", "eval, best")
+
+
+def _readings(ss: list[dict]) -> dict[str, list[float]]:
+    """Per seed, four readings of "final episode reward" (spec §9 leaves it open): the last 10 % of
+    training's episodes and of the evaluations (the report's two), the last evaluation, and the
+    best evaluation of the run (the most generous reading)."""
+    evals = [s.get("eval_curve", {}).get("eval_return") or [] for s in ss]
+    return dict(zip(READINGS, ([s["final_train_return"] for s in ss], [s["final_eval_return"] for s in ss],
+                               [e[-1] if e else float("nan") for e in evals],
+                               [max(_finite(e)) if _finite(e) else float("nan") for e in evals])))
+
+
+def render_readings(summaries: list[dict]) -> str:
+    """Markdown: every Table 1 entry that was run under the four readings of ``_readings`` (seed
+    mean ± std), beside the paper's value, so that which reading could give the paper's numbers
+    shows at a glance. The evaluation curves keep every evaluation of a run with at most
+    ``MAX_POINTS`` of them (a paper-budget run has 100 or 50), else the down-sampled ones."""
+    lines = ["| cell | method | seeds | " + " | ".join(READINGS) + " | paper |",
+             "| --- | --- | ---: | " + " | ".join("---:" for _ in READINGS) + " | ---: |"]
+    for cell in TABLE1_CELLS:
+        for title, variant in TABLE1_METHODS:
+            ss = table1_entry(summaries, cell, variant)
+            if not ss:
+                continue
+            r = _readings(ss)
+            lines.append(f"| {cell} | {title} | {len(ss)} | " + " | ".join(_ms(r[n]) for n in READINGS)
+                         + f" | {_paper_text(PAPER.get(cell, {}).get(variant))} |")
     return "\n".join(lines) + "\n"
 
 
@@ -555,38 +592,6 @@ def plot_extra(summaries: list[dict], out_dir: str) -> list[str]:
 
 
 BEGIN, END = "<!-- report:begin -->", "<!-- report:end -->"
-
-
-READINGS = ("train, last 10 %", "eval, last 10 %", "eval, last", "eval, best")
-
-
-def _readings(ss: list[dict]) -> dict[str, list[float]]:
-    """Per seed, four readings of "final episode reward" (spec §9 leaves it open): the last 10 % of
-    training's episodes and of the evaluations (the report's two), the last evaluation, and the
-    best evaluation of the run (the most generous reading)."""
-    evals = [s.get("eval_curve", {}).get("eval_return") or [] for s in ss]
-    return dict(zip(READINGS, ([s["final_train_return"] for s in ss], [s["final_eval_return"] for s in ss],
-                               [e[-1] if e else float("nan") for e in evals],
-                               [max(_finite(e)) if _finite(e) else float("nan") for e in evals])))
-
-
-def render_readings(summaries: list[dict]) -> str:
-    """Markdown: every Table 1 entry that was run under the four readings of ``_readings`` (seed
-    mean ± std), beside the paper's value, so that which reading could give the paper's numbers
-    shows at a glance. The evaluation curves keep every evaluation of a run with at most
-    ``MAX_POINTS`` of them (a paper-budget run has 100 or 50), else the down-sampled ones."""
-    lines = ["| cell | method | seeds | " + " | ".join(READINGS) + " | paper |",
-             "| --- | --- | ---: | " + " | ".join("---:" for _ in READINGS) + " | ---: |"]
-    for cell in TABLE1_CELLS:
-        for title, variant in TABLE1_METHODS:
-            ss = table1_entry(summaries, cell, variant)
-            if not ss:
-                continue
-            r = _readings(ss)
-            p = PAPER.get(cell, {}).get(variant)
-            paper = "not transcribed" if p is None else (f"{p[0]:.2f} ± {p[1]:.2f}" if p[1] else f"{p[0]:.2f}")
-            lines.append(f"| {cell} | {title} | {len(ss)} | " + " | ".join(_ms(r[n]) for n in READINGS) + f" | {paper} |")
-    return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
