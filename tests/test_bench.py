@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -299,3 +300,25 @@ def test_run_transfer_fits_the_device_limits_and_merges_without_losing_data(tmp_
     # a bundle without its last part: the runs before the cut come in, and the call says it failed
     assert rt.unpack([str(p) for p in parts[:-1]], str(tmp_path / "cut"), None) == 1
     assert (tmp_path / "cut" / "done-a").exists() and not (tmp_path / "cut" / "part-mid").exists()
+
+
+def test_run_wallclock_recovers_chunks_evaluations_and_host_from_the_stamps():
+    """bench/run_wallclock.py: rows stamped as run.py stamps them, from known chunk, evaluation and
+    host seconds, give those seconds back (the first chunk's stamp is that chunk alone)."""
+    mod = _bench_module("run_wallclock")
+    per_chunk, steps = 2, 400
+    chunk_s, eval_s, host_s = [1.0, 1.5, 0.5, 2.0], [0.25, 0.0, 0.75, 0.1], [0.01, 0.3, 0.02]
+    rows, wall = [], 0.0
+    for c, (dt, ev) in enumerate(zip(chunk_s, eval_s)):
+        wall += dt + (eval_s[c - 1] + host_s[c - 1] if c else 0.0)
+        for j in range(per_chunk):
+            rows.append({"iteration": c * per_chunk + j + 1, "wall_s": wall, "perf/env_steps_per_s": steps / dt})
+        if ev:
+            rows.append({"iteration": (c + 1) * per_chunk, "eval/seconds": ev})
+    s = mod.split(rows, per_chunk, steps)
+    np.testing.assert_allclose(s["chunks"], chunk_s)
+    np.testing.assert_allclose(s["eval"], eval_s)
+    np.testing.assert_allclose(s["host"], host_s, atol=1e-12)
+    np.testing.assert_allclose(s["checkpoint_like"], [0.3])
+    with pytest.raises(ValueError, match="whole chunks"):
+        mod.split(rows[1:], per_chunk, steps)
