@@ -2,7 +2,7 @@
 # Short GPU measurements in one device call (or after a long run, in what is left of the call):
 #   bash bench/gpu_benches.sh [DEADLINE_S [GROUPS]]
 # GROUPS (quoted, space-separated) picks and orders: cmdbuf replay rollout latency nnls graphs solver members
-# learner baselines contacts backends (the default, in this order: paper-preset TRVAE iterations
+# learner baselines contacts vision backends (the default runs all but vision, which contacts holds; in this order: paper-preset TRVAE iterations
 # with sleeping landmarks under XLA's default CUDA graphs and with its loops and conds in them too;
 # without and with the landmarks' fall replayed; the rollout step on training's physics (env,
 # policy, both; issue 15's <= 1 ms); the block solve's Newton loop at the
@@ -15,8 +15,8 @@
 # default 580), so that one that hangs cannot eat the call and the last ones are skipped cleanly.
 set -u
 deadline=${1:-580}
-all_groups="cmdbuf replay rollout latency nnls graphs solver members learner baselines contacts backends"
-groups=${2:-$all_groups}
+all_groups="cmdbuf replay rollout latency nnls graphs solver members learner baselines contacts vision backends"
+groups=${2:-${all_groups/ vision/}}
 for g in $groups; do
   case " $all_groups " in *" $g "*) ;; *) echo "unknown group: $g (the groups: $all_groups)" >&2; exit 2 ;; esac
 done
@@ -128,6 +128,9 @@ g_contacts() {
   # short call at a large E sees only contact-free steps, which the closed form skips (docs/benchmarks.md)
   run 240 python3 bench/env_throughput.py --envs 20,1024,32768 --agents 4 \
     --variants sphere,jax_contacts,landmarks,landmarks_jax_contacts
+  g_vision
+}
+g_vision() {
   # the vision env on training's physics (issue 15's >= 1M env steps/s at N = 4; N = 16 to report)
   run 150 python3 bench/camera_throughput.py --what env --envs 8192,32768 --agents 4 --repeats 2 \
     --set backend=jax_contacts --set sleeping_landmarks=true
