@@ -2,20 +2,20 @@
 # Short GPU measurements in one device call (or after a long run, in what is left of the call):
 #   bash bench/gpu_benches.sh [DEADLINE_S [GROUPS]]
 # GROUPS (quoted, space-separated) picks and orders: cmdbuf replay rollout latency nnls graphs solver members
-# learner baselines contacts vision backends (the default runs all but vision, which contacts holds; in this order: paper-preset TRVAE iterations
+# learner profile baselines contacts vision backends (the default runs all but vision, which contacts holds; in this order: paper-preset TRVAE iterations
 # with sleeping landmarks under XLA's default CUDA graphs and with its loops and conds in them too;
 # without and with the landmarks' fall replayed; the rollout step on training's physics (env,
 # policy, both; issue 15's <= 1 ms); the block solve's Newton loop at the
 # paper preset's E = 20 (MJX's while_loop against a fixed count; the DYN layer's NNLS under a vmap
 # over seeds; then both loops with XLA's while loops in CUDA graphs), the learner's step at 5
 # seeds vmapped and looped (seeds_learner) and 5, 10 and 40 seeds in one program against one, the
-# learner's bf16 A/B and its seed-batching, the two baselines' end-to-end throughput, the physics of backend="jax_contacts" against MJX's, and a paper-preset
+# learner's bf16 A/B and its seed-batching, its profile by network layer, the two baselines' end-to-end throughput, the physics of backend="jax_contacts" against MJX's, and a paper-preset
 # TRVAE iteration with each of the two, the closed form also with sleeping landmarks).
 # Each bench has its own timeout, cut to what is left before DEADLINE_S (seconds of this script,
 # default 580), so that one that hangs cannot eat the call and the last ones are skipped cleanly.
 set -u
 deadline=${1:-580}
-all_groups="cmdbuf replay rollout latency nnls graphs solver members learner baselines contacts vision backends"
+all_groups="cmdbuf replay rollout latency nnls graphs solver members learner profile baselines contacts vision backends"
 groups=${2:-${all_groups/ vision/}}
 for g in $groups; do
   case " $all_groups " in *" $g "*) ;; *) echo "unknown group: $g (the groups: $all_groups)" >&2; exit 2 ;; esac
@@ -111,6 +111,10 @@ g_learner() {
   run 110 python3 bench/learner_throughput.py --variants trvae,pixels --precision fp32,bf16 --cost
   run 60 python3 bench/learner_throughput.py --variants trvae --anchor encoded,given
   run 60 python3 bench/learner_throughput.py --variants trvae --seeds 5 | tail -1
+}
+g_profile() {
+  # where the TRVAE learner step's time goes, by network, layer and pass (issue 15's 1.2M images/s)
+  for p in fp32 bf16; do run 90 python3 bench/profile_top.py learner --precision "$p" --top 12 --depth 3; done
 }
 g_baselines() {
   # the minibatch step alone (MA2CL's with its auxiliary step; the paper: MA-TRVAE trains about 20 %

@@ -11,7 +11,8 @@ collision routines wrapped in scopes by this tool: ``kinematics``, ``crb``, ``fa
 * ``camera``: ``camera.render`` on E scenes of N drones (random poses, landmarks, shadows);
 * ``env``: ``--steps`` vision env steps (``step_batch``, PID, render hold) over E envs;
 * ``rollout``: the trainer's rollout step (policy + vision env) over E envs;
-* ``learner``: one TRVAE minibatch gradient step + optimiser update (``--pairs`` x N images).
+* ``learner``: one TRVAE minibatch gradient step + optimiser update (``--pairs`` x N images,
+  ``--precision fp32|bf16``).
 
     python bench/profile_top.py camera --envs 8192
     python bench/profile_top.py rollout --envs 20 --steps 50
@@ -45,7 +46,7 @@ import envs  # noqa: E402
 from envs.maqc import camera, contact_solver  # noqa: E402
 from envs.maqc import rotation as rot
 from envs.maqc.constants import LANDMARK_INIT_POS  # noqa: E402
-from trvae_jax import config  # noqa: E402
+from trvae_jax import config, networks  # noqa: E402
 from trvae_jax.model import make_model  # noqa: E402
 from trvae_jax.trainer import make_optimizer  # noqa: E402
 
@@ -113,7 +114,27 @@ def scope_of(op_name, depth):
     return "/".join(path[-depth:]) if path else "(outside the named scopes)"
 
 
-def workload(what, e, n, steps, pairs, opts=None, hub_solve=None, settle=0, actions="random"):
+# The learner's scopes: the networks' flax modules (their names head the op_names of their ops).
+NETWORKS = {n for n, o in vars(networks).items() if isinstance(o, type) and issubclass(o, networks.nn.Module)}
+
+
+def learner_scope(op_name, depth):
+    """"NatureDecoder/deconv3 backward" for an op of the learner step: the outermost network module
+    on its path, up to ``depth - 1`` layers below it, and whether it is the forward pass or the
+    gradient's (a ``transpose(...)`` around the module); the losses' and the optimiser's ops are
+    "(outside the networks)"."""
+    parts = op_name.split("/")
+    for i, part in enumerate(parts):
+        if _unwrap(part) in NETWORKS:
+            below = [q for q in parts[i + 1:-1]  # the last part is the primitive
+                     if not q.startswith("jit(") and q not in ("cond", "while", "body") and not q.startswith("branch_")]
+            below = below[:depth - 1]
+            phase = "backward" if part.startswith("transpose(") else "forward"
+            return "/".join([_unwrap(part)] + [_unwrap(q) for q in below]) + f" {phase}"
+    return "(outside the networks: losses, optimiser)"
+
+
+def workload(what, e, n, steps, pairs, opts=None, hub_solve=None, settle=0, actions="random", precision="fp32"):
     """(jitted fn, args) of one call of the workload; ``opts``: env options (env, rollout);
     ``settle``: env steps of held positions (PID action 0) from the reset before the profiled
     call (the landmarks land and, with ``sleeping_landmarks``, fall asleep); ``actions`` of the
@@ -146,7 +167,7 @@ def workload(what, e, n, steps, pairs, opts=None, hub_solve=None, settle=0, acti
                 return env.step_batch(s, base + scale * jax.random.uniform(k, (e, n, 3), minval=-1.0, maxval=1.0)), None
             return jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), steps))[0].drones.pos
         return jax.jit(run), (s0,)
-    cfg = config.make_config("paper", agents=n)
+    cfg = config.make_config("paper", agents=n, precision=precision)  # precision: the learner's (TrainConfig)
     model = make_model(cfg, env.action_size)
     params = model.init(jax.random.PRNGKey(0), n)
     if what == "rollout":
@@ -210,6 +231,7 @@ def main(argv=None):
     ap.add_argument("--settle", type=int, default=0, help="env steps holding position before the profiled call")
     ap.add_argument("--actions", default="random", choices=["random", "hold", "down"],
                     help="the env workload's actions")
+    ap.add_argument("--precision", default="fp32", choices=config.PRECISIONS, help="learner: the image networks' compute dtype")
     ap.add_argument("--hub-solve", default=None, choices=contact_solver.HUB_SOLVES, help="with --set contact_solve=blocks: library or blocked")
     args = ap.parse_args(argv)
     if not args.no_scopes:
@@ -217,7 +239,7 @@ def main(argv=None):
     opts = {k: int(v) if v.isdigit() else {"true": True, "false": False}.get(v, v)
             for k, _, v in (item.partition("=") for item in args.set)}
     fn, fargs = workload(args.what, args.envs, args.agents, args.steps, args.pairs, opts, args.hub_solve,
-                         args.settle, args.actions)
+                         args.settle, args.actions, args.precision)
     t0 = time.perf_counter()
     compiled = fn.lower(*fargs).compile()
     names = op_names(compiled.as_text())
@@ -244,12 +266,13 @@ def main(argv=None):
         op = names.get(hlo_op) or names.get(name) or names.get(re.sub(r"_(\d+)$", r".\1", name))
         if op is not None:
             matched += dur
-        scope = scope_of(op, args.depth) if op is not None else "(kernel not found in the HLO)"
+        scope_fn = learner_scope if args.what == "learner" else scope_of
+        scope = scope_fn(op, args.depth) if op is not None else "(kernel not found in the HLO)"
         by_scope[scope] += dur
         scope_n[scope] += 1
     busy = sum(total.values())
     dev = jax.devices()[0].device_kind
-    shape = f"pairs={args.pairs}" if args.what == "learner" else f"E={args.envs}" + (f" steps={args.steps}" if args.what != "camera" else "")
+    shape = f"pairs={args.pairs} {args.precision}" if args.what == "learner" else f"E={args.envs}" + (f" steps={args.steps}" if args.what != "camera" else "")
     print(f"# {dev}: {args.what} {shape} N={args.agents}: wall {1e3 * wall:.1f} ms (traced), "
           f"device busy {busy / 1e3:.1f} ms in {len(ev)} kernels ({busy / 1e3 / max(1, len(ev)) * 1e3:.1f} us each on average)")
     print("| kernel | launches | total ms | share |")

@@ -322,3 +322,16 @@ def test_run_wallclock_recovers_chunks_evaluations_and_host_from_the_stamps():
     np.testing.assert_allclose(s["checkpoint_like"], [0.3])
     with pytest.raises(ValueError, match="whole chunks"):
         mod.split(rows[1:], per_chunk, steps)
+
+
+def test_profile_top_names_the_learner_ops_by_network_layer_and_pass():
+    """bench/profile_top.py's learner scopes: the outermost network module, its layers below, and
+    forward or backward from the transpose around the module (op_names as JAX writes them)."""
+    mod = _bench_module("profile_top")
+    scope = mod.learner_scope
+    assert scope("jit(step)/transpose(jvp(NatureDecoder))/deconv3/cond/branch_0_fun/conv_general_dilated", 3) \
+        == "NatureDecoder/deconv3 backward"
+    assert scope("jit(step)/jvp(NatureEncoder)/trunk/conv2/add", 3) == "NatureEncoder/trunk/conv2 forward"
+    assert scope("jit(step)/jvp(NatureEncoder)/trunk/conv2/add", 2) == "NatureEncoder/trunk forward"
+    assert scope("jit(step)/jvp(Actor)/base/jit(relu)/max", 3) == "Actor/base forward"
+    assert scope("jit(step)/transpose(jvp())/mul", 3) == "(outside the networks: losses, optimiser)"
