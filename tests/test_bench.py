@@ -335,3 +335,18 @@ def test_profile_top_names_the_learner_ops_by_network_layer_and_pass():
     assert scope("jit(step)/jvp(NatureEncoder)/trunk/conv2/add", 2) == "NatureEncoder/trunk forward"
     assert scope("jit(step)/jvp(Actor)/base/jit(relu)/max", 3) == "Actor/base forward"
     assert scope("jit(step)/transpose(jvp())/mul", 3) == "(outside the networks: losses, optimiser)"
+
+
+@pytest.mark.slow  # about a minute on the 2-core CPU, most of it compiles
+def test_contact_solve_cost_reports_its_rows_and_a_newton_step_costs_more_than_none():
+    """bench/contact_solve_cost.py at toy size: its four timing rows, and XLA's cost of a physics
+    step with one Newton step above the cost of the same step with none (the solve is not free)."""
+    import re
+
+    p = subprocess.run([sys.executable, str(ROOT / "bench" / "contact_solve_cost.py"), "--envs", "4", "--agents", "2",
+                        "--warmup", "5"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert p.returncode == 0, p.stderr[-2000:]
+    rows = [ln for ln in p.stdout.splitlines() if re.match(r"\| \d, \d \|", ln)]
+    assert len(rows) == 4, p.stdout
+    flops = [float(m.group(1).replace(",", "")) for m in re.finditer(r"step\(s\): ([\d,]+) flops", p.stdout)]
+    assert len(flops) == 2 and flops[1] > flops[0] > 0, p.stdout
