@@ -190,6 +190,37 @@ def test_scaling_points_group_a_method_over_numbers_of_drones(tmp_path):
     assert [p.rsplit("/", 1)[-1] for p in figs if p.endswith("_scaling.png")] == ["results_flock-PID_scaling.png"]
 
 
+def test_noise_points_put_each_method_beside_its_clean_row(tmp_path):
+    """Fig. 10's data: AE, beta-VAE and TRVAE under each noise setting of otherwise equal runs, the
+    clean runs first, from the fake runs' closed forms; other settings and variants join nothing."""
+    reset = {"reset_controller": True}
+    noisy = {"shared": {"obs_noise": "shared", "obs_noise_std": (10.0,)},
+             "agent": {"obs_noise": "agent", "obs_noise_std": (10.0, 5.0, 2.0, 5.0)}}
+
+    def run(name, variant, shift=0.0, **env):
+        ss = report.summarize_run(str(_fake_run(tmp_path / name, variant, env={**reset, **env})))
+        for s in ss:
+            s["final_train_return"] -= shift
+        return ss
+
+    ss = (run("tr", "trvae") + run("tr-sh", "trvae", 10.0, **noisy["shared"]) + run("tr-ag", "trvae", 20.0, **noisy["agent"])
+          + run("ae-sh", "ae", 30.0, **noisy["shared"]) + run("px-sh", "pixels", **noisy["shared"])
+          + report.summarize_run(str(_fake_run(tmp_path / "carry", "trvae", env=noisy["shared"]))))
+    pts = report.noise_points(ss)
+    assert list(pts) == [("flock-PID-n4", ""), ("flock-PID-n4", "env.reset_controller=True")]
+    by_noise = pts[("flock-PID-n4", "env.reset_controller=True")]
+    assert list(by_noise) == ["none", "agent, sigma 10,5,2,5", "shared, sigma 10"]
+    assert list(by_noise["none"]) == ["trvae"] and list(by_noise["shared, sigma 10"]) == ["ae", "trvae"]
+    m, sd, n, r = by_noise["shared, sigma 10"]["trvae"]
+    assert (n, m, sd) == (2, pytest.approx(-45.5), pytest.approx(11.5))  # seeds -24 - 10, -47 - 10
+    assert r == pytest.approx([-34.0, -57.0])
+    assert by_noise["agent, sigma 10,5,2,5"]["trvae"][0] == pytest.approx(-55.5)
+    assert by_noise["shared, sigma 10"]["ae"][0] == pytest.approx(-65.5)
+    assert list(pts[("flock-PID-n4", "")]) == ["shared, sigma 10"]  # carried-over controllers: no clean row
+    figs = report.plot_extra(ss, str(tmp_path))
+    assert [p.rsplit("/", 1)[-1] for p in figs if p.endswith("_noise.png")] == ["results_flock-PID-n4_noise.png"]
+
+
 def test_cell_figures_split_rows_from_ablations():
     """Methods with >= ROW_SEEDS seeds are the cell's rows: the main figure draws those that are
     Table 1's entries, the other rows go to their own figure beside their variant's entry; a

@@ -499,6 +499,41 @@ def beta2_points(summaries: list[dict]) -> dict:
             for key, by_beta in sorted(groups.items()) if sum(b > 0 for b in by_beta) >= 2}
 
 
+NOISE_VARIANTS = ("ae", "vae", "trvae")  # Fig. 10's methods (spec algorithm.md §13)
+
+
+def noise_label(env: config_lib.EnvOptions) -> str:
+    """"none", "shared, sigma 10" or "agent, sigma 10,5,2,5": an observation-noise setting."""
+    if env.obs_noise == "none":
+        return "none"
+    return f"{env.obs_noise}, sigma {','.join(f'{x:g}' for x in np.atleast_1d(env.obs_noise_std))}"
+
+
+def noise_points(summaries: list[dict]) -> dict:
+    """Fig. 10's data: {(cell, setting): {noise: {variant: (mean, std, seeds, returns)}}}, the final
+    training-episode returns of AE, beta-VAE and TRVAE runs that differ from each other in their
+    observation noise alone (``env.obs_noise``, ``env.obs_noise_std``; the setting: the other
+    fields that differ from the paper preset, ``noise_label`` naming the noise, "none" first: the
+    clean rows of the same setting). Settings without a noisy run are left out."""
+    clean = {"env.obs_noise": config_lib.EnvOptions.obs_noise, "env.obs_noise_std": config_lib.EnvOptions.obs_noise_std}
+    groups: dict = {}
+    for s in summaries:
+        if s["variant"] not in NOISE_VARIANTS:
+            continue
+        cfg = config_lib.from_dict(s["config"])
+        rest = ",".join(settings(config_lib.with_values(cfg, clean)))
+        groups.setdefault((s["cell"], rest), {}).setdefault(noise_label(cfg.env), {}) \
+            .setdefault(s["variant"], []).append(s["final_train_return"])
+    out = {}
+    for key, by_noise in sorted(groups.items()):
+        if set(by_noise) == {"none"}:
+            continue
+        order = sorted(by_noise, key=lambda n: (n != "none", n))
+        out[key] = {n: {v: (float(np.mean(r)), float(np.std(r)), len(r), list(r)) for v, r in sorted(by_noise[n].items())}
+                    for n in order}
+    return out
+
+
 def scaling_points(summaries: list[dict]) -> dict:
     """Fig. 6's data: {(task-action, method): [(agents, train mean, train std, eval mean, eval std,
     seeds), ...] sorted by agents}, the final returns (last 10 %) of a method at each number of
@@ -523,9 +558,9 @@ def scaling_points(summaries: list[dict]) -> dict:
 
 
 def plot_extra(summaries: list[dict], out_dir: str) -> list[str]:
-    """Fig. 1-style return vs wall-clock, Fig. 4-style posterior loss and Fig. 17-style beta2
-    ablation, one PNG per cell each, and Fig. 6-style return vs number of drones, one PNG per
-    task-action, where the summaries hold the data."""
+    """Fig. 1-style return vs wall-clock, Fig. 4-style posterior loss, Fig. 17-style beta2
+    ablation and Fig. 10-style observation noise, one PNG per cell each, and Fig. 6-style return
+    vs number of drones, one PNG per task-action, where the summaries hold the data."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -590,6 +625,29 @@ def plot_extra(summaries: list[dict], out_dir: str) -> list[str]:
                ylabel="training-episode return, last 10 %")
         legend_below(ax)
         save(fig, f"results_{cell}_beta2.png")
+    noise = noise_points(summaries)
+    for cell in sorted({k[0] for k in noise}):
+        keys = [k for k in noise if k[0] == cell]
+        fig, axes = plt.subplots(1, len(keys), figsize=(5.5 * len(keys), 3.6), squeeze=False)
+        for ax, key in zip(axes[0], keys):
+            labels = list(noise[key])
+            for j, variant in enumerate(NOISE_VARIANTS):
+                at = [(i, noise[key][n][variant]) for i, n in enumerate(labels) if variant in noise[key][n]]
+                if not at:
+                    continue
+                x = np.array([i for i, _ in at]) + 0.2 * (j - 1)
+                colour = f"C{j}"  # one colour a method in every panel
+                ax.errorbar(x, [p[0] for _, p in at], yerr=[p[1] for _, p in at], fmt="o", capsize=3, color=colour,
+                            label=f"{variant} ({min(p[2] for _, p in at)}-{max(p[2] for _, p in at)} seeds)")
+                for xi, (_, p) in zip(x, at):  # each seed
+                    ax.plot([xi] * p[2], p[3], ".", color=colour, alpha=0.5)
+            ax.set_xticks(range(len(labels)), labels, fontsize=7)
+            ax.set_xlim(-0.5, len(labels) - 0.5)
+            ax.set(title=f"{cell}: final training return vs observation noise" + (f"\n{key[1]}" if key[1] else ""),
+                   xlabel="observation noise (0-255 pixel units)", ylabel="training-episode return, last 10 %")
+            ax.title.set_fontsize(7 if key[1] else 10)
+            legend_below(ax)
+        save(fig, f"results_{cell}_noise.png")
     scaling = scaling_points(summaries)
     for task_action in sorted({k[0] for k in scaling}):
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
