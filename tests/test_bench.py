@@ -350,3 +350,13 @@ def test_contact_solve_cost_reports_its_rows_and_a_newton_step_costs_more_than_n
     assert len(rows) == 4, p.stdout
     flops = [float(m.group(1).replace(",", "")) for m in re.finditer(r"step\(s\): ([\d,]+) flops", p.stdout)]
     assert len(flops) == 2 and flops[1] > flops[0] > 0, p.stdout
+
+
+def test_bf16_gradients_distances_are_the_cosine_and_relative_distance_of_each_group():
+    """bench/bf16_gradients.py's per-group measure, on gradients whose cosine and distance are known."""
+    mod = _bench_module("bf16_gradients")
+    ref = {"a": {"w": np.array([1.0, 0.0]), "b": np.array([0.0])}, "c": {"w": np.array([3.0, 4.0])}}
+    g = {"a": {"w": np.array([2.0, 0.0]), "b": np.array([0.0])}, "c": {"w": np.array([-4.0, 3.0])}}
+    d = mod.distances(g, ref)
+    assert d["a"] == pytest.approx((1.0, 1.0))  # twice the reference: parallel, |g - r| = |r|
+    assert d["c"] == pytest.approx((0.0, np.sqrt(2.0)))  # orthogonal, equal norms
