@@ -44,6 +44,9 @@ def split(rows: list[dict], iters_per_chunk: int, steps_per_chunk: int) -> dict:
 
 
 def _report(run_dir: str) -> str:
+    for name in ("config.json", "metrics.jsonl"):
+        if not os.path.isfile(os.path.join(run_dir, name)):
+            raise SystemExit(f"{run_dir}: no {name}, so not a run dir that train.py wrote")
     with open(os.path.join(run_dir, "config.json")) as f:
         meta = json.load(f)
     cfg = config_lib.from_dict(meta["config"])
