@@ -67,7 +67,8 @@ def distances(g: dict, ref: dict) -> dict:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--variant", default="trvae", choices=["trvae", "vae", "ae", "pixels", "ma2cl"])
+    # not ma2cl: its model.loss is pixels' PPO loss (its auxiliary task takes its own step)
+    ap.add_argument("--variant", default="trvae", choices=["trvae", "vae", "ae", "pixels"])
     ap.add_argument("--envs", type=int, default=4)
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--drift", type=float, default=0.01, help="the anchor's relative step from the encoder")
@@ -98,7 +99,8 @@ def main(argv=None):
     dev = jax.devices()[0]
     print(f"# {dev.platform} {dev.device_kind}, jax {jax.__version__}: {args.variant}, {batch['value'].shape[0]} pairs "
           f"x {batch['pixels'].shape[1]} images of a real rollout, anchor drift {args.drift:g}")
-    print("| parameter group | bf16: cosine | bf16: relative distance | another key: cosine | another key: relative distance |")
+    print("| parameter group | bf16: cosine | bf16: relative distance | another key: cosine "
+          "| another key: relative distance |")
     print("| --- | ---: | ---: | ---: | ---: |")
     for name in g32:
         print(f"| {name} | " + " | ".join(f"{d[name][0]:.4f} | {d[name][1]:.2e}" for d in (d16, d_other)) + " |")

@@ -231,7 +231,8 @@ def main(argv=None):
     ap.add_argument("--settle", type=int, default=0, help="env steps holding position before the profiled call")
     ap.add_argument("--actions", default="random", choices=["random", "hold", "down"],
                     help="the env workload's actions")
-    ap.add_argument("--precision", default="fp32", choices=config.PRECISIONS, help="learner: the image networks' compute dtype")
+    ap.add_argument("--precision", default="fp32", choices=config.PRECISIONS,
+                    help="learner: the image networks' compute dtype")
     ap.add_argument("--hub-solve", default=None, choices=contact_solver.HUB_SOLVES, help="with --set contact_solve=blocks: library or blocked")
     args = ap.parse_args(argv)
     if not args.no_scopes:
@@ -259,6 +260,7 @@ def main(argv=None):
     by_scope = collections.Counter()
     scope_n = collections.Counter()
     matched = 0.0
+    scope_fn = learner_scope if args.what == "learner" else scope_of
     for name, hlo_op, dur in ev:
         key = re.sub(r"[._]\d+$", "", name)  # fusion.123 -> fusion
         total[key] += dur
@@ -266,13 +268,15 @@ def main(argv=None):
         op = names.get(hlo_op) or names.get(name) or names.get(re.sub(r"_(\d+)$", r".\1", name))
         if op is not None:
             matched += dur
-        scope_fn = learner_scope if args.what == "learner" else scope_of
         scope = scope_fn(op, args.depth) if op is not None else "(kernel not found in the HLO)"
         by_scope[scope] += dur
         scope_n[scope] += 1
     busy = sum(total.values())
     dev = jax.devices()[0].device_kind
-    shape = f"pairs={args.pairs} {args.precision}" if args.what == "learner" else f"E={args.envs}" + (f" steps={args.steps}" if args.what != "camera" else "")
+    if args.what == "learner":
+        shape = f"pairs={args.pairs} {args.precision}"
+    else:
+        shape = f"E={args.envs}" + (f" steps={args.steps}" if args.what != "camera" else "")
     print(f"# {dev}: {args.what} {shape} N={args.agents}: wall {1e3 * wall:.1f} ms (traced), "
           f"device busy {busy / 1e3:.1f} ms in {len(ev)} kernels ({busy / 1e3 / max(1, len(ev)) * 1e3:.1f} us each on average)")
     print("| kernel | launches | total ms | share |")

@@ -203,8 +203,8 @@ def test_noise_points_put_each_method_beside_its_clean_row(tmp_path):
             s["final_train_return"] -= shift
         return ss
 
-    ss = (run("tr", "trvae") + run("tr-sh", "trvae", 10.0, **noisy["shared"]) + run("tr-ag", "trvae", 20.0, **noisy["agent"])
-          + run("ae-sh", "ae", 30.0, **noisy["shared"]) + run("px-sh", "pixels", **noisy["shared"])
+    ss = (run("tr", "trvae") + run("tr-sh", "trvae", 10.0, **noisy["shared"])
+          + run("tr-ag", "trvae", 20.0, **noisy["agent"]) + run("ae-sh", "ae", 30.0, **noisy["shared"]) + run("px-sh", "pixels", **noisy["shared"])
           + report.summarize_run(str(_fake_run(tmp_path / "carry", "trvae", env=noisy["shared"]))))
     pts = report.noise_points(ss)
     assert list(pts) == [("flock-PID-n4", ""), ("flock-PID-n4", "env.reset_controller=True")]

@@ -529,8 +529,8 @@ def noise_points(summaries: list[dict]) -> dict:
         if set(by_noise) == {"none"}:
             continue
         order = sorted(by_noise, key=lambda n: (n != "none", n))
-        out[key] = {n: {v: (float(np.mean(r)), float(np.std(r)), len(r), list(r)) for v, r in sorted(by_noise[n].items())}
-                    for n in order}
+        out[key] = {n: {v: (float(np.mean(r)), float(np.std(r)), len(r), list(r))
+                        for v, r in sorted(by_noise[n].items())} for n in order}
     return out
 
 
