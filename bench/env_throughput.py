@@ -19,7 +19,8 @@ MJX's own ``make_constraint`` instead of the contact rows built from static bodi
 ``landmarks_sleep`` (the landmarks with ``sleeping_landmarks``: once they rest and while no drone
 is near, the drones step in the drones-only scene; the untimed warm-up call lets them settle),
 ``jax_contacts`` and ``landmarks_jax_contacts`` (no MJX: the contacts in closed form,
-``backend="jax_contacts"``, without and with the landmarks), ``landmarks_jax_contacts_sleep``
+``backend="jax_contacts"``, without and with the landmarks), ``jax_contacts_all`` (the same
+without ``compact_contacts``: every env of the batch solves once one touches), ``landmarks_jax_contacts_sleep``
 (the closed form with ``sleeping_landmarks``).
 Envs step through ``env.step_batch`` (``vmap(env.step)`` with batch-level branches).
 """
@@ -54,6 +55,7 @@ VARIANTS = {
     "landmarks_mjxrows": dict(landmarks=True, contact_solve="blocks", _mjx_rows=True),
     "landmarks_sleep": dict(landmarks=True, sleeping_landmarks=True),
     "jax_contacts": dict(backend="jax_contacts"),
+    "jax_contacts_all": dict(backend="jax_contacts", compact_contacts=False),
     "landmarks_jax_contacts": dict(landmarks=True, backend="jax_contacts"),
     "landmarks_jax_contacts_sleep": dict(landmarks=True, backend="jax_contacts", sleeping_landmarks=True),
 }

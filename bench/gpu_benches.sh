@@ -2,7 +2,7 @@
 # Short GPU measurements in one device call (or after a long run, in what is left of the call):
 #   bash bench/gpu_benches.sh [DEADLINE_S [GROUPS]]
 # GROUPS (quoted, space-separated) picks and orders: cmdbuf replay rollout latency nnls graphs
-# solver members learner profile baselines contacts vision backends. The default runs all but
+# solver members learner profile baselines contacts compact vision backends. The default runs all but
 # vision (which contacts holds), in this order: paper-preset TRVAE iterations with sleeping
 # landmarks under XLA's default CUDA graphs and with its loops and conds in them too; without and
 # with the landmarks' fall replayed; the rollout step on training's physics (env, policy, both;
@@ -11,14 +11,15 @@
 # with XLA's while loops in CUDA graphs), the learner's step at 5 seeds vmapped and looped
 # (seeds_learner) and 5, 10 and 40 seeds in one program against one, the learner's bf16 A/B and
 # its seed-batching, its profile by network layer and pass, the two baselines' end-to-end
-# throughput, the physics of backend="jax_contacts" against MJX's (then the vision env on it),
+# throughput, the physics of backend="jax_contacts" against MJX's (then the vision env on it), the
+# closed form's drones-only scene with and without compact_contacts,
 # and a paper-preset TRVAE iteration with each of the two, the closed form also with sleeping
 # landmarks.
 # Each bench has its own timeout, cut to what is left before DEADLINE_S (seconds of this script,
 # default 580), so that one that hangs cannot eat the call and the last ones are skipped cleanly.
 set -u
 deadline=${1:-580}
-all_groups="cmdbuf replay rollout latency nnls graphs solver members learner profile baselines contacts vision backends"
+all_groups="cmdbuf replay rollout latency nnls graphs solver members learner profile baselines contacts compact vision backends"
 groups=${2:-${all_groups/ vision/}}
 for g in $groups; do
   case " $all_groups " in *" $g "*) ;; *) echo "unknown group: $g (the groups: $all_groups)" >&2; exit 2 ;; esac
@@ -136,6 +137,12 @@ g_contacts() {
   run 240 python3 bench/env_throughput.py --envs 20,1024,32768 --agents 4 \
     --variants sphere,jax_contacts,landmarks,landmarks_jax_contacts
   g_vision
+}
+g_compact() {
+  # the closed form's drones-only scene with the solve in the touching envs' sub-batch
+  # (compact_contacts, the default) against the whole batch's (issue 15's >= 10M env steps/s)
+  run 200 python3 bench/env_throughput.py --envs 8192,32768 --agents 4 --variants jax_contacts_all,jax_contacts \
+    --repeats 2
 }
 g_vision() {
   # the vision env on training's physics (issue 15's >= 1M env steps/s at N = 4; N = 16 to report)

@@ -268,6 +268,73 @@ def test_drone_steps_are_the_step_by_step_solve():
             np.testing.assert_array_equal(np.asarray(b), np.asarray(a))
 
 
+def test_drone_steps_solve_only_the_touching_envs_under_batch_axis():
+    """With ``batch_axis`` the envs that touch something are solved in a sub-batch and the others
+    keep their free flight: the non-touching envs' results are the free flight's, bit for bit,
+    and the touching envs' are the whole-batch solve's of the same sub-batch (the padded
+    gather's), bit for bit; an outer named axis takes the largest sub-batch of its members; a
+    batch with more touching envs than the largest sub-batch solves the whole batch."""
+    env = envs.make("flock", 3, "RPM", obs="kin", backend="jax_contacts")
+    drones, _ = _drone_step_cases(env)
+    rpm = jnp.broadcast_to(jnp.asarray([1.02, 0.98, 1.01])[:, None] * DRONE.hover_rpm, (3, 4))
+    lay, c, n = env._contacts, env.c, env.c.aggr_phy_steps
+    assert contacts.touching_batches(16, 1) == (1, 4, 16) and contacts.touching_batches(20) == (20,)
+    assert contacts.touching_batches(32768) == (128, 512, 2048, 8192, 32768)
+
+    def once(d, axes, batch_axis=None):
+        return contacts.drone_steps(lay, c, d, rpm, "PYB", env.cfg.solver_iterations, env.cfg.ls_iterations, n,
+                                    axes, batch_axis, smallest_batch=1)
+
+    compact = jax.jit(jax.vmap(lambda d: once(d, ("b",), "b"), axis_name="b"))
+    whole = jax.jit(jax.vmap(lambda d: once(d, ("b",)), axis_name="b"))
+    free = jax.jit(jax.vmap(lambda d: once(d, ())))  # each env alone: no env here touches
+    pick = lambda tree, i: jax.tree.map(lambda y: y[np.asarray(i)], tree)  # noqa: E731
+
+    def equal(got, want):
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+    cases = np.zeros(16, int)
+    cases[[2, 8, 15]] = [1, 2, 3]  # three touching envs: the sub-batch of 4, padded with env 15
+    got = compact(pick(drones, cases))
+    air = [i for i in range(16) if cases[i] == 0]
+    equal(pick(got, air), free(pick(drones, cases[air])))
+    equal(pick(got, [2, 8, 15]), pick(whole(pick(drones, cases[[2, 8, 15, 15]])), [0, 1, 2]))
+    assert np.asarray(got[1])[[2, 8, 15]].any(axis=1).all() and not np.asarray(got[1])[air].any()
+
+    one = np.zeros(16, int)
+    one[5] = 1  # one touching env: the sub-batch of 1
+    equal(pick(compact(pick(drones, one)), [5]), whole(pick(drones, one[[5]])))
+    many = np.asarray([1, 2, 3, 0, 1] + [0] * 11)  # four touching: the sub-batch of 4
+    equal(pick(compact(pick(drones, many)), [0, 1, 2, 4]), whole(pick(drones, many[[0, 1, 2, 4]])))
+    most = np.asarray([1, 2, 3, 1, 2] + [0] * 11)  # five touching: the whole batch
+    equal(compact(pick(drones, most)), whole(pick(drones, most)))
+
+    # Under an outer named axis the sub-batch is the largest its members need, so the choice stays
+    # a branch (a switch of the free flight, the sub-batches of 1 and 4 and the whole batch), not a
+    # select that runs them all; each seed then agrees with its own compaction up to the solve's
+    # sensitivity to a batch's rounding (a drone bouncing off another: up to 4e-3 m/s).
+    seeds = np.stack([one, cases])
+    nested = jax.vmap(jax.vmap(lambda d: once(d, ("b", "s"), "b"), axis_name="b"), axis_name="s")
+    branches = [len(e.params["branches"]) for e in _eqns(jax.make_jaxpr(nested)(pick(drones, seeds)).jaxpr)
+                if e.primitive.name == "cond"]
+    assert 4 in branches, branches
+    got = jax.jit(nested)(pick(drones, seeds))
+    for s_, case in enumerate((one, cases)):
+        for a, b in zip(jax.tree.leaves(jax.tree.map(lambda y: y[s_], got)), jax.tree.leaves(compact(pick(drones, case)))):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=5e-3)
+
+
+def _eqns(jaxpr):
+    """Every equation of ``jaxpr``, inside scans and branches too."""
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for p in eqn.params.values():
+            for sub in p if isinstance(p, (tuple, list)) else (p,):
+                if hasattr(sub, "jaxpr"):
+                    yield from _eqns(sub.jaxpr)
+
+
 def test_landing_and_resting_landmarks_agree_with_mjx():
     """Motors off from the reset: drones fall 0.1 m and land, the landmarks drop onto the ground
     and settle; after 1 s the poses agree with a converged MJX solve, the drones rest at their

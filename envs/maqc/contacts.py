@@ -565,8 +565,27 @@ def physics_step(lay: ContactLayout, c: CF2X, drones, lms: Landmarks, rpm: Array
     return drones, lms, contact_flags(lay, dist)
 
 
+MIN_TOUCHING_BATCH = 64
+"""The smallest sub-batch ``drone_steps`` gathers the touching envs into (``batch_axis``): below
+it, gathering and scattering costs more kernels than the solve of the whole batch saves."""
+
+TOUCHING_AXIS = "touching_envs"
+"""The ``vmap`` axis of the touching envs' sub-batch (``drone_steps``' ``batch_axis``)."""
+
+
+def touching_batches(size: int, smallest: int = MIN_TOUCHING_BATCH) -> tuple[int, ...]:
+    """The sub-batch sizes of a batch of ``size`` envs, ascending: ``size // 4``, ``size // 16``,
+    ... down to ``smallest``, then ``size`` itself (the whole batch, no gather)."""
+    sizes, k = [size], size // 4
+    while k >= max(smallest, 1):
+        sizes.insert(0, k)
+        k //= 4
+    return tuple(sizes)
+
+
 def drone_steps(lay: ContactLayout, c: CF2X, drones, rpm: Array, mode: str, iterations: int,
-                ls_iterations: int, steps: int, axes: tuple[str, ...] = ()):
+                ls_iterations: int, steps: int, axes: tuple[str, ...] = (), batch_axis: str | None = None,
+                smallest_batch: int = MIN_TOUCHING_BATCH):
     """``steps`` physics steps of a scene without landmarks (``lay.num_landmarks == 0``: the
     state-only scene, or the drones of an env whose landmarks sleep): (drones, contact [A]).
 
@@ -579,20 +598,30 @@ def drone_steps(lay: ContactLayout, c: CF2X, drones, rpm: Array, mode: str, iter
     ``physics_step`` would have flown free from the same states, and the free flight is the
     answer; otherwise the steps are redone one by one with the solve. ``axes``: the enclosing
     ``vmap`` axes, over which the test is taken (``physics_step``).
+
+    ``batch_axis`` (one of ``axes``: the envs' ``vmap``, ``step_batch``'s): under that ``vmap`` the
+    steps are redone only for the envs that touch something, gathered into the smallest sub-batch
+    of ``touching_batches`` that holds them (taken over the other axes too, so that it stays a
+    branch), and scattered back; the others keep their free flight. Without it, once one env of
+    the batch touches, every env redoes its steps with the solve, and a large batch, where some env
+    touches on most steps, pays the solve for all. The result is the same: an env without an
+    active row gets the free flight from the solve as well (``physics_step``).
     """
     assert lay.num_landmarks == 0, "drone_steps is for a scene without landmarks"
+    assert batch_axis is None or batch_axis in axes, f"batch_axis {batch_axis!r} is not one of axes {axes}"
     ft = drones.pos.dtype
     a = lay.num_agents
     none = initial_landmarks(0, ft)
     eye = jnp.eye(3, dtype=ft)[None]
+    no_hit = jnp.zeros((a,), bool)
 
-    def solved():
+    def solved(d0, r, sub_axes):  # the steps redone one by one with the solve
         def sub(carry, _):
             d, hit = carry
-            d, _, h = physics_step(lay, c, d, none, rpm, mode, iterations, ls_iterations, axes)
+            d, _, h = physics_step(lay, c, d, none, r, mode, iterations, ls_iterations, sub_axes)
             return (d, hit | h), None
 
-        return jax.lax.scan(sub, (drones, jnp.zeros((a,), bool)), None, length=steps)[0]
+        return jax.lax.scan(sub, (d0, no_hit), None, length=steps)[0]
 
     zero = jnp.zeros_like(drones.pos)  # the solve's forces when no row is active
 
@@ -607,5 +636,36 @@ def drone_steps(lay: ContactLayout, c: CF2X, drones, rpm: Array, mode: str, iter
         return collide(lay, c, x, jnp.concatenate([eye, rot.quat_to_mat(d.quat)]))[0]
 
     with jax.named_scope("contact_test"):
-        touch = jax.vmap(dist_of)(starts) <= 0  # [steps, C]: active (< 0) or flagged as contact
-    return jax.lax.cond(any_of(touch, axes), solved, lambda: (end, jnp.zeros((a,), bool)))
+        touch = jnp.any(jax.vmap(dist_of)(starts) <= 0)  # some row active (< 0) or flagged as contact
+    if batch_axis is None:
+        return jax.lax.cond(any_of(touch, axes), lambda: solved(drones, rpm, axes), lambda: (end, no_hit))
+    outer = tuple(x for x in axes if x != batch_axis)
+
+    @jax.custom_batching.custom_vmap
+    def redo(d0, r, flown, hit):  # one env, as without batch_axis (a vmap over another axis)
+        return jax.lax.cond(hit, lambda: solved(d0, r, ()), lambda: (flown, no_hit))
+
+    @redo.def_vmap
+    def redo_touching(size, in_batched, d0, r, flown, hit):
+        d0, r, flown, hit = jax.tree.map(
+            lambda x, b: x if b else jnp.broadcast_to(x, (size,) + jnp.shape(x)), (d0, r, flown, hit), tuple(in_batched))
+        sizes = touching_batches(size, smallest_batch)
+        count = jnp.sum(hit.astype(jnp.int32))
+        if outer:
+            count = jax.lax.pmax(count, outer)
+        nothing = (flown, jnp.zeros((size, a), bool))
+        solve_all = jax.vmap(lambda d, r_: solved(d, r_, (TOUCHING_AXIS,) + outer), axis_name=TOUCHING_AXIS)
+
+        def some(k):  # the touching envs' sub-batch of k (padded with an out-of-range index)
+            def branch():
+                idx = jnp.nonzero(hit, size=k, fill_value=size)[0]
+                part = solve_all(*jax.tree.map(lambda x: x[jnp.minimum(idx, size - 1)], (d0, r)))
+                return jax.tree.map(lambda full, p: full.at[idx].set(p, mode="drop"), nothing, part)
+            return branch
+
+        branches = [lambda: nothing] + [some(k) for k in sizes[:-1]] + [lambda: solve_all(d0, r)]
+        with jax.named_scope("touching_envs"):
+            out = jax.lax.switch(jnp.searchsorted(jnp.asarray((0,) + sizes), count), branches)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return redo(drones, rpm, end, touch)

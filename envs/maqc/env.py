@@ -430,8 +430,9 @@ class MAQCEnv:
         free flight of a swarm in the air is tested once per env step (``contacts.drone_steps``)."""
         cfg = self.cfg
         with jax.named_scope("physics"):
+            batch_axis = _ENV_AXIS if cfg.compact_contacts and _ENV_AXIS in axes else None
             return contacts.drone_steps(lay, self.c, drones, rpm, cfg.physics, cfg.solver_iterations,
-                                        cfg.ls_iterations, self.c.aggr_phy_steps, axes)
+                                        cfg.ls_iterations, self.c.aggr_phy_steps, axes, batch_axis)
 
     def _frozen_substeps(self, drones, data, rpm: Array, axes: tuple[str, ...] = ()):
         """``_substeps`` with the landmarks asleep: the drones step in the drones-only scene (their

@@ -86,6 +86,12 @@ class EnvOptions:
     converged: the same iterates, with no device-to-host read in the step). Needs
     ``contact_solve='blocks'``; a scene of drones alone, which 'while' leaves to ``mjx.forward``,
     then takes the block path too (the same solution up to float32 rounding)."""
+    compact_contacts: bool = True
+    """backend='jax_contacts', drones-only scene (state observations, or the landmarks asleep),
+    under ``step_batch``: an env step redoes its physics steps with the contact solve only in the
+    envs that touch something, gathered into a sub-batch (``contacts.drone_steps``), instead of
+    in every env of the batch once one touches. The same results; False is the whole-batch solve,
+    kept to measure what the gather saves (docs/benchmarks.md)."""
     sleeping_landmarks: bool = False
     """Speed option (the original never lets a landmark sleep): landmarks at rest with no drone
     near leave the solve, frozen, and the drones step with the drones-only model until a drone
@@ -157,6 +163,8 @@ def validate(cfg: MAQCConfig) -> None:
     if cfg.backend == "jax_contacts" and cfg.drone_collision == "cylinder":
         raise ValueError("backend='jax_contacts' collides drones as spheres or not at all: drone_collision "
                          "'sphere' or 'none' (the cylinder-cylinder pair needs MJX: backend='mjx')")
+    if not isinstance(cfg.compact_contacts, (bool, np.bool_)):
+        raise ValueError(f"compact_contacts must be true or false, got {cfg.compact_contacts!r}")
     if not isinstance(cfg.sleeping_landmarks, (bool, np.bool_)):
         raise ValueError(f"sleeping_landmarks must be true or false, got {cfg.sleeping_landmarks!r}")
     if cfg.sleeping_landmarks:
