@@ -21,7 +21,8 @@ is near, the drones step in the drones-only scene; the untimed warm-up call lets
 ``jax_contacts`` and ``landmarks_jax_contacts`` (no MJX: the contacts in closed form,
 ``backend="jax_contacts"``, without and with the landmarks), ``jax_contacts_all`` (the same
 without ``compact_contacts``: every env of the batch solves once one touches), ``landmarks_jax_contacts_sleep``
-(the closed form with ``sleeping_landmarks``).
+(the closed form with ``sleeping_landmarks``), ``landmarks_jax_contacts_sleep_all`` (the same
+without ``compact_contacts``).
 Envs step through ``env.step_batch`` (``vmap(env.step)`` with batch-level branches).
 """
 
@@ -58,6 +59,8 @@ VARIANTS = {
     "jax_contacts_all": dict(backend="jax_contacts", compact_contacts=False),
     "landmarks_jax_contacts": dict(landmarks=True, backend="jax_contacts"),
     "landmarks_jax_contacts_sleep": dict(landmarks=True, backend="jax_contacts", sleeping_landmarks=True),
+    "landmarks_jax_contacts_sleep_all": dict(landmarks=True, backend="jax_contacts", sleeping_landmarks=True,
+                                             compact_contacts=False),
 }
 
 

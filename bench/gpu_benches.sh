@@ -139,10 +139,13 @@ g_contacts() {
   g_vision
 }
 g_compact() {
-  # the closed form's drones-only scene with the solve in the touching envs' sub-batch
-  # (compact_contacts, the default) against the whole batch's (issue 15's >= 10M env steps/s)
+  # compact_contacts (the default) against the whole batch's path: the closed form's drones-only
+  # scene with the solve in the touching envs' sub-batch (issue 15's >= 10M env steps/s), then the
+  # landmarks' scene with sleeping landmarks, the awake envs' full scene in a sub-batch
   run 200 python3 bench/env_throughput.py --envs 8192,32768 --agents 4 --variants jax_contacts_all,jax_contacts \
     --repeats 2
+  run 200 python3 bench/env_throughput.py --envs 8192,32768 --agents 4 \
+    --variants landmarks_jax_contacts_sleep_all,landmarks_jax_contacts_sleep --repeats 2
 }
 g_vision() {
   # the vision env on training's physics (issue 15's >= 1M env steps/s at N = 4; N = 16 to report)

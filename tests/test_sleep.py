@@ -118,24 +118,39 @@ def test_a_drone_flying_at_a_landmark_wakes_it_before_contact(pair):
 
 
 @pytest.mark.slow  # 50-100 s on the 2-core CPU: the fast suite keeps under 25 minutes
-def test_step_batch_takes_the_branch_of_its_envs_and_equals_vmap_step_in_free_flight(pair):
+@pytest.mark.parametrize("sub_batches", [False, True], ids=["whole-batch", "awake-sub-batch"])
+def test_step_batch_takes_the_branch_of_its_envs_and_equals_vmap_step_in_free_flight(pair, sub_batches, monkeypatch):
+    """``sub_batches``: sub-batches down to one env (``compact_contacts``), so that the mixed batch
+    takes the branch that steps its awake env again in the full scene, alone."""
     _, e = pair
     sleepy = e.env
+    if sub_batches:
+        monkeypatch.setattr(contacts, "MIN_TOUCHING_BATCH", 1)
     s = _settled(e)
     near = _with_drones(s, s.drones.replace(pos=s.drones.pos.at[0].set(jnp.array([0.9, 0.0, 0.1]))))
-    batches = {"all asleep": [s, s, s], "mixed": [s, near, s], "all awake": [s.replace(sleep=jnp.int32(0))] * 3}
-    acts = jax.random.uniform(jax.random.PRNGKey(1), (3, A, 4), minval=-1, maxval=1)
-    vmapped, batched = jax.jit(jax.vmap(sleepy.step)), jax.jit(sleepy.step_batch)
+    batches = {"all asleep": [s] * 4, "mixed": [s, near, s, s], "all awake": [s.replace(sleep=jnp.int32(0))] * 4}
+    acts = jax.random.uniform(jax.random.PRNGKey(1), (4, A, 4), minval=-1, maxval=1)
+    vmapped = jax.jit(jax.vmap(sleepy.step))
+    batched = jax.jit(lambda b, a: sleepy.step_batch(b, a))  # traced here: after the monkeypatch
     for name, states in batches.items():
         b = jax.tree.map(lambda *x: jnp.stack(x), *states)
-        assert int(jax.vmap(sleepy._asleep)(b).sum()) == {"all asleep": 3, "mixed": 2, "all awake": 0}[name]
+        assert int(jax.vmap(sleepy._asleep)(b).sum()) == {"all asleep": 4, "mixed": 3, "all awake": 0}[name]
         want, got = vmapped(b, acts), batched(b, acts)
         # the state that carries over, but for MJX's derived fields (forces, contacts, ...), which
         # the drones-only branch leaves stale in the full scene's data and nothing reads, and the
         # sleeping landmarks' Newton warm start (where a solve starts, not what it converges to)
         carried = lambda x: (x.replace(data=None), *_landmark_q(x.data))  # noqa: E731
+        # A sub-batch of one rounds unlike a batch of four. MJX's converged solve keeps the awake
+        # landmarks within 1e-5; the closed form's two Newton iterations on their resting rows
+        # carry the rounding into them (measured: 6.4e-4 m/s of a resting landmark's vertical
+        # velocity, 2.7e-6 m of its height), as they do the drones' bounce
+        # (tests/test_contacts.py); that the awake env took the full scene is asserted below
+        atol = 1e-6 if not (sub_batches and name == "mixed") else 1e-5 if sleepy.cfg.backend == "mjx" else 2e-3
         for w, g in zip(jax.tree.leaves(carried(want)), jax.tree.leaves(carried(got))):
-            np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=0, atol=1e-6, err_msg=name)
+            np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=0, atol=atol, err_msg=name)
+        if name == "mixed":  # the awake env's landmarks moved in the full scene, the others held at rest
+            lv = np.abs(np.asarray(jax.vmap(_landmark_q)(got.data)[1])).max((1, 2))
+            assert lv[1] > 0 and (lv[[0, 2, 3]] == 0).all(), lv
 
 
 @pytest.mark.parametrize("kwargs", [dict(obs="kin"), dict(landmarks=True, physics="DYN"),

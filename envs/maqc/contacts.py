@@ -573,9 +573,11 @@ TOUCHING_AXIS = "touching_envs"
 """The ``vmap`` axis of the touching envs' sub-batch (``drone_steps``' ``batch_axis``)."""
 
 
-def touching_batches(size: int, smallest: int = MIN_TOUCHING_BATCH) -> tuple[int, ...]:
+def touching_batches(size: int, smallest: int | None = None) -> tuple[int, ...]:
     """The sub-batch sizes of a batch of ``size`` envs, ascending: ``size // 4``, ``size // 16``,
-    ... down to ``smallest``, then ``size`` itself (the whole batch, no gather)."""
+    ... down to ``smallest`` (default ``MIN_TOUCHING_BATCH``), then ``size`` itself (the whole
+    batch, no gather)."""
+    smallest = MIN_TOUCHING_BATCH if smallest is None else smallest
     sizes, k = [size], size // 4
     while k >= max(smallest, 1):
         sizes.insert(0, k)
@@ -585,7 +587,7 @@ def touching_batches(size: int, smallest: int = MIN_TOUCHING_BATCH) -> tuple[int
 
 def drone_steps(lay: ContactLayout, c: CF2X, drones, rpm: Array, mode: str, iterations: int,
                 ls_iterations: int, steps: int, axes: tuple[str, ...] = (), batch_axis: str | None = None,
-                smallest_batch: int = MIN_TOUCHING_BATCH):
+                smallest_batch: int | None = None):
     """``steps`` physics steps of a scene without landmarks (``lay.num_landmarks == 0``: the
     state-only scene, or the drones of an env whose landmarks sleep): (drones, contact [A]).
 

@@ -249,13 +249,17 @@ class MAQCEnv:
 
     def _physics_batch(self, states: EnvState, actions: Array, render: bool, axis_name: str | None):
         """``vmap(_step)`` over the batch. With sleeping landmarks the drones-only scene is a real
-        branch, taken when every env's landmarks sleep (over ``axis_name`` too); otherwise every
-        env steps in MJX's full scene and the sleeping envs' landmarks are held frozen. So this
-        equals ``vmap(step)`` (which picks the scene per env) except that a sleeping env's drones
-        with active contact rows of their own (on the ground, against each other) are solved with
-        the landmarks' resting rows in the same Newton solve when another env is awake: they then
-        differ at the solver's tolerance. Picking per env under ``vmap`` would run both scenes for
-        every env (docs/benchmarks.md, "Sleeping landmarks", measures why that does not pay).
+        branch, taken when every env's landmarks sleep (over ``axis_name`` too). With a few envs
+        awake (``compact_contacts``, and no more than a sub-batch of ``contacts.touching_batches``
+        holds, the largest over ``axis_name``) every env steps in the drones-only scene and the
+        awake ones step again in the full scene, gathered into that sub-batch: what ``vmap(step)``
+        gives. With more awake, every env steps in the full scene and the sleeping envs'
+        landmarks are held frozen. That equals ``vmap(step)`` (which picks the scene per env)
+        except that a sleeping env's drones with active contact rows of their own (on the
+        ground, against each other) are solved with the landmarks' resting rows in the same
+        Newton solve: they then differ at the solver's tolerance. Picking per env under ``vmap``
+        would run both scenes for every env (docs/benchmarks.md, "Sleeping landmarks", measures
+        why that does not pay).
         With ``replay_landmark_fall`` an env replaying the landmarks' fall counts as asleep for
         the branch, and takes the fall's table in both."""
         outer = () if axis_name is None else ((axis_name,) if isinstance(axis_name, str) else tuple(axis_name))
@@ -270,9 +274,10 @@ class MAQCEnv:
             return batch("full")()
         asleep = jax.vmap(self._asleep)(states)
         scripted = jax.vmap(self._on_script)(states)  # all False without replay_landmark_fall
-        n, total = jnp.sum((asleep | scripted).astype(jnp.int32)), asleep.size
-        if axis_name is not None:
-            n, total = jax.lax.psum(n, axis_name), jax.lax.psum(total, axis_name)
+        awake = ~(asleep | scripted)
+        n_awake = jnp.sum(awake.astype(jnp.int32))
+        if outer:
+            n_awake = jax.lax.pmax(n_awake, outer)
 
         def full_held():
             s, subs = batch("full")()
@@ -287,7 +292,19 @@ class MAQCEnv:
             qvel = s.data.qvel.at[:, j:].set(jnp.where(keep, 0.0, s.data.qvel[:, j:]))
             return s.replace(data=s.data.replace(qpos=qpos, qvel=qvel)), subs
 
-        return jax.lax.cond(n == total, batch("frozen"), full_held)
+        def some_awake(k):  # every env frozen, then the awake ones again in the full scene, k at a time
+            def branch():
+                frozen = batch("frozen")()
+                idx = jnp.nonzero(awake, size=k, fill_value=asleep.size)[0]
+                take = lambda x: x[jnp.minimum(idx, asleep.size - 1)]  # noqa: E731  (the pads: dropped below)
+                part = jax.vmap(lambda st, a: self._step(st, a, render=render, physics="full", axes=axes),
+                                axis_name=_ENV_AXIS)(*jax.tree.map(take, (states, actions)))
+                return jax.tree.map(lambda all_, p: all_.at[idx].set(p, mode="drop"), frozen, part)
+            return branch
+
+        sizes = contacts.touching_batches(asleep.size) if self.cfg.compact_contacts else (asleep.size,)
+        branches = [batch("frozen")] + [some_awake(k) for k in sizes[:-1]] + [full_held]
+        return jax.lax.switch(jnp.searchsorted(jnp.asarray((0,) + sizes), n_awake), branches)
 
     def _reach_args(self, state: EnvState) -> tuple:
         """``sleep.out_of_reach``'s arguments for ``state``."""

@@ -87,11 +87,12 @@ class EnvOptions:
     ``contact_solve='blocks'``; a scene of drones alone, which 'while' leaves to ``mjx.forward``,
     then takes the block path too (the same solution up to float32 rounding)."""
     compact_contacts: bool = True
-    """backend='jax_contacts', drones-only scene (state observations, or the landmarks asleep),
-    under ``step_batch``: an env step redoes its physics steps with the contact solve only in the
-    envs that touch something, gathered into a sub-batch (``contacts.drone_steps``), instead of
-    in every env of the batch once one touches. The same results; False is the whole-batch solve,
-    kept to measure what the gather saves (docs/benchmarks.md)."""
+    """Under ``step_batch``, the costly scene only for the envs that need it, gathered into a
+    sub-batch (``contacts.touching_batches``) instead of for every env once one needs it: with
+    backend='jax_contacts' in the drones-only scene, the contact solve for the envs that touch
+    something (``contacts.drone_steps``); with ``sleeping_landmarks``, the full scene for the envs
+    whose landmarks are awake (``MAQC._physics_batch``). The same results as ``vmap(step)``; False
+    is the whole-batch path, kept to measure what the gather saves (docs/benchmarks.md)."""
     sleeping_landmarks: bool = False
     """Speed option (the original never lets a landmark sleep): landmarks at rest with no drone
     near leave the solve, frozen, and the drones step with the drones-only model until a drone
