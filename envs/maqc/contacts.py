@@ -568,7 +568,8 @@ def physics_step(lay: ContactLayout, c: CF2X, drones, lms: Landmarks, rpm: Array
 MIN_TOUCHING_BATCH = 64
 """The smallest sub-batch ``drone_steps`` gathers the touching envs into (``batch_axis``), and the
 env's batched step its awake envs with sleeping landmarks (``compact_contacts``): below it,
-gathering and scattering costs more kernels than the solve of the whole batch saves."""
+a batch is small enough for the GPU to wait on kernel launches (the paper preset's E = 20), where
+a gather and a scatter would add kernels and save no time (not measured apart)."""
 
 TOUCHING_AXIS = "touching_envs"
 """The ``vmap`` axis of the touching envs' sub-batch (``drone_steps``' ``batch_axis``)."""
