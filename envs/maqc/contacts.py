@@ -587,6 +587,27 @@ def touching_batches(size: int, smallest: int | None = None) -> tuple[int, ...]:
     return tuple(sizes)
 
 
+def in_sub_batches(flag: Array, count: Array, sizes: tuple[int, ...], base, part, whole, args):
+    """``base()`` with the entries of the envs where ``flag`` [E] holds replaced by ``part`` of
+    theirs, gathered into the smallest sub-batch of ``sizes`` (``touching_batches``) that holds
+    ``count`` of them (padded with copies, whose results are dropped); ``base()`` alone when
+    ``count`` is 0, ``whole()`` when it exceeds every sub-batch. ``count``: the flagged envs, taken
+    over any enclosing ``vmap`` axes by the caller, so that the choice stays a ``switch``.
+    ``base``, ``whole``: thunks returning pytrees of [E, ...]; ``part``: [k, ...] leaves of
+    ``args`` to the same pytree of [k, ...]."""
+    size = flag.shape[0]
+
+    def some(k):
+        def branch():
+            idx = jnp.nonzero(flag, size=k, fill_value=size)[0]
+            got = part(*jax.tree.map(lambda x: x[jnp.minimum(idx, size - 1)], args))
+            return jax.tree.map(lambda all_, p: all_.at[idx].set(p, mode="drop"), base(), got)
+        return branch
+
+    branches = [base] + [some(k) for k in sizes[:-1]] + [whole]
+    return jax.lax.switch(jnp.searchsorted(jnp.asarray((0,) + sizes), count), branches)
+
+
 def drone_steps(lay: ContactLayout, c: CF2X, drones, rpm: Array, mode: str, iterations: int,
                 ls_iterations: int, steps: int, axes: tuple[str, ...] = (), batch_axis: str | None = None,
                 smallest_batch: int | None = None):
@@ -653,23 +674,14 @@ def drone_steps(lay: ContactLayout, c: CF2X, drones, rpm: Array, mode: str, iter
     def redo_touching(size, in_batched, d0, r, flown, hit):
         d0, r, flown, hit = jax.tree.map(
             lambda x, b: x if b else jnp.broadcast_to(x, (size,) + jnp.shape(x)), (d0, r, flown, hit), tuple(in_batched))
-        sizes = touching_batches(size, smallest_batch)
         count = jnp.sum(hit.astype(jnp.int32))
         if outer:
             count = jax.lax.pmax(count, outer)
-        nothing = (flown, jnp.zeros((size, a), bool))
         solve_all = jax.vmap(lambda d, r_: solved(d, r_, (TOUCHING_AXIS,) + outer), axis_name=TOUCHING_AXIS)
-
-        def some(k):  # the touching envs' sub-batch of k (padded with an out-of-range index)
-            def branch():
-                idx = jnp.nonzero(hit, size=k, fill_value=size)[0]
-                part = solve_all(*jax.tree.map(lambda x: x[jnp.minimum(idx, size - 1)], (d0, r)))
-                return jax.tree.map(lambda full, p: full.at[idx].set(p, mode="drop"), nothing, part)
-            return branch
-
-        branches = [lambda: nothing] + [some(k) for k in sizes[:-1]] + [lambda: solve_all(d0, r)]
         with jax.named_scope("touching_envs"):
-            out = jax.lax.switch(jnp.searchsorted(jnp.asarray((0,) + sizes), count), branches)
+            out = in_sub_batches(hit, count, touching_batches(size, smallest_batch),
+                                 lambda: (flown, jnp.zeros((size, a), bool)), solve_all,
+                                 lambda: solve_all(d0, r), (d0, r))
         return out, jax.tree.map(lambda _: True, out)
 
     return redo(drones, rpm, end, touch)

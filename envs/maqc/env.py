@@ -292,19 +292,10 @@ class MAQCEnv:
             qvel = s.data.qvel.at[:, j:].set(jnp.where(keep, 0.0, s.data.qvel[:, j:]))
             return s.replace(data=s.data.replace(qpos=qpos, qvel=qvel)), subs
 
-        def some_awake(k):  # every env frozen, then the awake ones again in the full scene, k at a time
-            def branch():
-                frozen = batch("frozen")()
-                idx = jnp.nonzero(awake, size=k, fill_value=asleep.size)[0]
-                take = lambda x: x[jnp.minimum(idx, asleep.size - 1)]  # noqa: E731  (the pads: dropped below)
-                part = jax.vmap(lambda st, a: self._step(st, a, render=render, physics="full", axes=axes),
-                                axis_name=_ENV_AXIS)(*jax.tree.map(take, (states, actions)))
-                return jax.tree.map(lambda all_, p: all_.at[idx].set(p, mode="drop"), frozen, part)
-            return branch
-
+        full = jax.vmap(lambda st, a: self._step(st, a, render=render, physics="full", axes=axes),
+                        axis_name=_ENV_AXIS)  # the awake envs again, in the full scene
         sizes = contacts.touching_batches(asleep.size) if self.cfg.compact_contacts else (asleep.size,)
-        branches = [batch("frozen")] + [some_awake(k) for k in sizes[:-1]] + [full_held]
-        return jax.lax.switch(jnp.searchsorted(jnp.asarray((0,) + sizes), n_awake), branches)
+        return contacts.in_sub_batches(awake, n_awake, sizes, batch("frozen"), full, full_held, (states, actions))
 
     def _reach_args(self, state: EnvState) -> tuple:
         """``sleep.out_of_reach``'s arguments for ``state``."""
