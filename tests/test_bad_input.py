@@ -13,6 +13,7 @@ from trvae_jax import config
     (dict(ls_iterations=0), "ls_iterations must be an integer >= 1"),
     (dict(physics="ODE"), "physics='ODE'"),
     (dict(obs_noise="agent", obs_noise_std=(1.0,)), "one sigma per agent"),
+    (dict(compact_contacts="yes"), "compact_contacts must be true or false"),
 ])
 def test_env_construction(kwargs, words):
     with pytest.raises(ValueError, match=words):
