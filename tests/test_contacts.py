@@ -205,15 +205,7 @@ def test_the_contact_free_test_is_taken_over_the_batch_and_an_outer_axis():
     s = jax.vmap(jax.vmap(env.reset))(jax.random.split(KEY, 6).reshape(2, 3, 2))
 
     def conds(fn):  # cond equations anywhere in the traced program (inside scans, branches)
-        def walk(jaxpr):
-            n = 0
-            for eqn in jaxpr.eqns:
-                n += eqn.primitive.name == "cond"
-                for p in eqn.params.values():
-                    for sub in p if isinstance(p, (tuple, list)) else (p,):
-                        n += walk(sub.jaxpr) if hasattr(sub, "jaxpr") else 0
-            return n
-        return walk(jax.make_jaxpr(fn)(s, jnp.zeros((2, 3, 2, 3))).jaxpr)
+        return sum(e.primitive.name == "cond" for e in _eqns(jax.make_jaxpr(fn)(s, jnp.zeros((2, 3, 2, 3))).jaxpr))
 
     named = jax.vmap(lambda st, a: env.step_batch(st, a, "seeds"), axis_name="seeds")
     unnamed = jax.vmap(env.step_batch)

@@ -667,7 +667,7 @@ def drone_steps(lay: ContactLayout, c: CF2X, drones, rpm: Array, mode: str, iter
     outer = tuple(x for x in axes if x != batch_axis)
 
     @jax.custom_batching.custom_vmap
-    def redo(d0, r, flown, hit):  # one env, as without batch_axis (a vmap over another axis)
+    def redo(d0, r, flown, hit):  # one env, unbatched; under the envs' vmap the rule below runs instead
         return jax.lax.cond(hit, lambda: solved(d0, r, ()), lambda: (flown, no_hit))
 
     @redo.def_vmap
