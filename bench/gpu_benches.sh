@@ -117,7 +117,11 @@ g_learner() {
   run 60 python3 bench/learner_throughput.py --variants trvae --seeds 5 | tail -1
 }
 g_profile() {
-  # where the TRVAE learner step's time goes, by network, layer and pass (issue 15's 1.2M images/s)
+  # where the TRVAE learner step's time goes, by network, layer and pass (issue 15's 1.2M images/s);
+  # first the trunk's strided convs folded to stride 1 (networks.STRIDED_CONV, the default since
+  # its commit) against cuDNN's strided form, whose bf16 conv1 ran on a generic engine at 1d4fd8f
+  run 120 python3 bench/learner_throughput.py --variants trvae,pixels --precision fp32,bf16 \
+    --strided-conv space_to_depth,direct
   for p in fp32 bf16; do run 90 python3 bench/profile_top.py learner --precision "$p" --top 12 --depth 3; done
 }
 g_baselines() {

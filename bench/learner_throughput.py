@@ -11,6 +11,7 @@ x N agents (4000 images for N = 4); 20 steps are scanned inside one compiled cal
     python bench/learner_throughput.py --variants trvae,pixels --cost   # XLA's flops and bytes of a step, and their rates
     python bench/learner_throughput.py --variants trvae --anchor given,encoded   # the anchor's posterior given or not
     python bench/learner_throughput.py --variants trvae --encoder-update joint,separate   # ReprConfig.encoder_update
+    python bench/learner_throughput.py --variants trvae --strided-conv space_to_depth,direct   # networks.STRIDED_CONV
 
 With ``--seeds K`` the step is ``vmap``-ed over K independent parameter sets and minibatches (the
 trainer's seed axis), and images/s counts all K: per-image cost against K = 1 says what batching
@@ -48,7 +49,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from envs.core import Observation  # noqa: E402
-from trvae_jax import config  # noqa: E402
+from trvae_jax import config, networks  # noqa: E402
 from trvae_jax.model import make_model  # noqa: E402
 from trvae_jax.trainer import apply_grads, make_optimizer, minibatch_grads, optimizer_groups, optimizer_view  # noqa: E402
 
@@ -149,6 +150,9 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3, help="timed calls (the median is reported)")
     ap.add_argument("--anchor", default="given", help="comma-separated: given, encoded (see the docstring)")
     ap.add_argument("--encoder-update", default="joint", help="comma-separated: joint, separate (ReprConfig.encoder_update)")
+    ap.add_argument("--strided-conv", default=networks.STRIDED_CONV,
+                    help="comma-separated: space_to_depth, direct (networks.STRIDED_CONV: the GPU form of the trunk's "
+                         "strided convolutions)")
     ap.add_argument("--cost", action="store_true", help="add XLA's flops and bytes per step (one seed) and their rates")
     args = ap.parse_args(argv)
     dev = jax.devices()[0]
@@ -163,22 +167,27 @@ def main(argv=None):
     updates = args.encoder_update.split(",")
     if set(updates) - set(config.ENCODER_UPDATES):
         ap.error(f"--encoder-update takes {', '.join(config.ENCODER_UPDATES)}; got {args.encoder_update!r}")
+    forms = args.strided_conv.split(",")
+    if set(forms) - {"space_to_depth", "direct"}:
+        ap.error(f"--strided-conv takes space_to_depth, direct; got {args.strided_conv!r}")
     extra = " GFLOP per step | GB per step | TFLOP/s | TB/s |" if args.cost else ""
-    print("| variant | precision | seeds | seeds learner | anchor | encoder update | images per step and seed | "
+    print("| variant | precision | seeds | seeds learner | anchor | encoder update | strided conv | images per step and seed | "
           "images/s, all seeds | ms per step | compile s |" + extra)
-    print("| --- | --- | ---: | --- | --- | --- | ---: | ---: | ---: | ---: |" + " ---: |" * (4 * args.cost), flush=True)
+    print("| --- | --- | ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: |" + " ---: |" * (4 * args.cost), flush=True)
     for v in args.variants.split(","):
         for p in map(int, args.pairs.split(",")):
             for prec in args.precision.split(","):
                 for k in map(int, args.seeds.split(",")):
                     for mode in modes if k > 1 else ["-"]:
-                        for anc, upd in ((a, u) for a in anchors for u in updates):
+                        for anc, upd, form in ((a, u, f) for a in anchors for u in updates for f in forms):
+                            networks.STRIDED_CONV = form  # read at trace time; each bench traces anew
+                            jax.clear_caches()
                             comp, ips, ms, (flops, nbytes) = bench(
                                 v, p, args.agents, steps=args.steps, repeats=args.repeats, precision=prec, seeds=k,
                                 seeds_learner=mode, anchor=anc, encoder_update=upd)
                             cols = (f" {flops / 1e9:.1f} | {nbytes / 1e9:.2f} | {flops / ms / 1e9:.3g} | "
                                     f"{nbytes / ms / 1e9:.3g} |") if args.cost else ""
-                            print(f"| {v} | {prec} | {k} | {mode} | {anc} | {upd} | {p * args.agents} | {ips:,.0f} | "
+                            print(f"| {v} | {prec} | {k} | {mode} | {anc} | {upd} | {form} | {p * args.agents} | {ips:,.0f} | "
                                   f"{ms:.1f} | {comp:.1f} |" + cols, flush=True)
 
 

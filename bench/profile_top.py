@@ -12,7 +12,7 @@ collision routines wrapped in scopes by this tool: ``kinematics``, ``crb``, ``fa
 * ``env``: ``--steps`` vision env steps (``step_batch``, PID, render hold) over E envs;
 * ``rollout``: the trainer's rollout step (policy + vision env) over E envs;
 * ``learner``: one TRVAE minibatch gradient step + optimiser update (``--pairs`` x N images,
-  ``--precision fp32|bf16``).
+  ``--precision fp32|bf16``, ``--strided-conv space_to_depth|direct``).
 
     python bench/profile_top.py camera --envs 8192
     python bench/profile_top.py rollout --envs 20 --steps 50
@@ -233,8 +233,11 @@ def main(argv=None):
                     help="the env workload's actions")
     ap.add_argument("--precision", default="fp32", choices=config.PRECISIONS,
                     help="learner: the image networks' compute dtype")
+    ap.add_argument("--strided-conv", default=networks.STRIDED_CONV, choices=["space_to_depth", "direct"],
+                    help="learner: networks.STRIDED_CONV, the GPU form of the trunk's strided convolutions")
     ap.add_argument("--hub-solve", default=None, choices=contact_solver.HUB_SOLVES, help="with --set contact_solve=blocks: library or blocked")
     args = ap.parse_args(argv)
+    networks.STRIDED_CONV = args.strided_conv
     if not args.no_scopes:
         instrument_mjx()
     opts = {k: int(v) if v.isdigit() else {"true": True, "false": False}.get(v, v)
@@ -274,7 +277,7 @@ def main(argv=None):
     busy = sum(total.values())
     dev = jax.devices()[0].device_kind
     if args.what == "learner":
-        shape = f"pairs={args.pairs} {args.precision}"
+        shape = f"pairs={args.pairs} {args.precision} {args.strided_conv}"
     else:
         shape = f"E={args.envs}" + (f" steps={args.steps}" if args.what != "camera" else "")
     print(f"# {dev}: {args.what} {shape} N={args.agents}: wall {1e3 * wall:.1f} ms (traced), "

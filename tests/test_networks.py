@@ -1,5 +1,7 @@
 """Layer shapes and parameter counts of spec §3, and the init choices that matter."""
 
+import re
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -229,6 +231,40 @@ def test_conv_patches_equal_xla_convolution_with_gradients(k, s, pad, c_in, f, h
                 for conv in (nets._conv_patches, nets._conv_xla)]
     for got, want in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1])):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-4 * float(jnp.abs(want).max()))
+
+
+@pytest.mark.parametrize("k,s,c_in,f,hw", [(8, 4, 4, 32, (48, 64)), (4, 2, 32, 64, (11, 15)), (6, 3, 2, 5, (13, 11)),
+                                            (4, 4, 3, 2, (9, 10)), (2, 2, 5, 3, (4, 4))])
+def test_space_to_depth_conv_equals_the_strided_convolution_with_gradients(k, s, c_in, f, hw):
+    """The GPU form of a strided VALID conv (each s x s block folded into channels, a stride-1
+    conv of ceil(k/s)^2 taps) against XLA's strided convolution: outputs and both gradients, for
+    the trunk's two strided layers and shapes whose last rows and columns no window reaches."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (3,) + hw + (c_in,))
+    w = jax.random.normal(jax.random.PRNGKey(1), (k, k, c_in, f)) / k
+
+    def strided(x, w, s):
+        return jax.lax.conv_general_dilated(x, w, (s, s), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    r = jax.random.normal(jax.random.PRNGKey(2), strided(x, w, s).shape)
+    assert r.shape[1:3] == ((hw[0] - k) // s + 1, (hw[1] - k) // s + 1)
+    with jax.default_matmul_precision("highest"):
+        outs = [(conv(x, w, s), jax.grad(lambda x, w: (conv(x, w, s) * r).sum(), (0, 1))(x, w))
+                for conv in (nets._conv_space_to_depth, strided)]
+    for got, want in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1])):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-4 * float(jnp.abs(want).max()))
+
+
+@pytest.mark.parametrize("form,strides", [("space_to_depth", {"[1, 1]"}), ("direct", {"[1, 1]", "[2, 2]", "[4, 4]"})])
+def test_strided_conv_form_decides_the_gpu_programs_strides(monkeypatch, form, strides):
+    """networks.STRIDED_CONV: folded, the encoder's GPU program (forward and gradient) holds only
+    stride-1 convolutions; direct, the trunk's 8x8/4 and 4x4/2 reach cuDNN as strided ones."""
+    monkeypatch.setattr(nets, "STRIDED_CONV", form)
+    jax.clear_caches()  # the form is read when a program is traced
+    enc, img = nets.NatureEncoder("vae"), jnp.zeros((2, 48, 64, 4), jnp.uint8)
+    pe = enc.init(KEY, img)
+    text = jax.jit(jax.grad(lambda p: enc.apply(p, img)[0].sum())).trace(pe).lower(lowering_platforms=("cuda",)).as_text()
+    assert set(re.findall(r"stablehlo\.convolution.*?stride = (\[[0-9, ]+\])", text)) == strides
+    jax.clear_caches()
 
 
 def test_image_networks_lower_to_convolutions_on_gpu_and_to_none_on_cpu():

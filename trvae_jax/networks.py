@@ -41,9 +41,38 @@ def _dense(features: int, gain: float = RELU_GAIN, name: str | None = None, dtyp
     return nn.Dense(features, kernel_init=_orth(gain), bias_init=nn.initializers.zeros, name=name, dtype=dtype)
 
 
+STRIDED_CONV: Literal["space_to_depth", "direct"] = "space_to_depth"
+"""How the GPU program computes a VALID convolution whose stride divides its kernel (the trunk's
+8x8/4 and 4x4/2): "space_to_depth" folds each s x s block of the input into channels and runs a
+stride-1 convolution of ceil(k/s)^2 taps (``_conv_space_to_depth``); "direct" hands cuDNN the
+strided convolution. Read when a program is traced; ``bench/learner_throughput.py
+--strided-conv`` compares the two."""
+
+
 def _conv_xla(x: Array, w: Array, stride: int, pad: int) -> Array:
+    k = w.shape[0]
+    if STRIDED_CONV == "space_to_depth" and stride > 1 and pad == 0 and k % stride == 0:
+        return _conv_space_to_depth(x, w, stride)
     return jax.lax.conv_general_dilated(x, w, (stride, stride), [(pad, pad)] * 2,
                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+def _conv_space_to_depth(x: Array, w: Array, s: int) -> Array:
+    """A VALID k x k convolution of stride s, k = m s, as a stride-1 m x m convolution of the input
+    with each s x s block folded into its channels.
+
+    y[i, j] = sum_{a, b < k} x[s i + a, s j + b] w[a, b] = sum_{p, q < m} X[i + p, j + q] W[p, q]
+    with X[u, v, (r, t, c)] = x[s u + r, s v + t, c] and W[p, q, (r, t, c)] = w[s p + r, s q + t, c].
+    The trunk's first layer has 4 input channels, a poor shape for the tensor cores (in bfloat16
+    cuDNN ran it on a generic engine, the learner's slowest kernel: docs/benchmarks.md); folded,
+    it is a 2 x 2 convolution of 64 channels. Rows past the last output's window are dropped."""
+    k, c, f = w.shape[0], w.shape[2], w.shape[3]
+    m = k // s
+    ho, wo = (x.shape[1] - k) // s + 1, (x.shape[2] - k) // s + 1
+    hq, wq = ho + m - 1, wo + m - 1
+    xq = x[:, :hq * s, :wq * s].reshape(-1, hq, s, wq, s, c).transpose(0, 1, 3, 2, 4, 5).reshape(-1, hq, wq, s * s * c)
+    wq_ = w.reshape(m, s, m, s, c, f).transpose(0, 2, 1, 3, 4, 5).reshape(m, m, s * s * c, f)
+    return jax.lax.conv_general_dilated(xq, wq_, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
 def _conv_patches(x: Array, w: Array, stride: int, pad: int) -> Array:
