@@ -118,11 +118,13 @@ g_learner() {
 }
 g_profile() {
   # where the TRVAE learner step's time goes, by network, layer and pass (issue 15's 1.2M images/s);
-  # first the trunk's strided convs folded to stride 1 (networks.STRIDED_CONV, the default since
-  # its commit) against cuDNN's strided form, whose bf16 conv1 ran on a generic engine at 1d4fd8f
+  # first cuDNN's strided form of the trunk's strided convs (networks.STRIDED_CONV's default; its bf16
+  # conv1 ran on a generic engine at 1d4fd8f) against the input folded to stride 1 (space_to_depth)
   run 120 python3 bench/learner_throughput.py --variants trvae,pixels --precision fp32,bf16 \
-    --strided-conv space_to_depth,direct
-  for p in fp32 bf16; do run 90 python3 bench/profile_top.py learner --precision "$p" --top 12 --depth 3; done
+    --strided-conv direct,space_to_depth
+  for p in fp32 bf16; do for f in direct space_to_depth; do
+    run 90 python3 bench/profile_top.py learner --precision "$p" --strided-conv "$f" --top 12 --depth 3
+  done; done
 }
 g_baselines() {
   # the minibatch step alone (MA2CL's with its auxiliary step; the paper: MA-TRVAE trains about 20 %

@@ -41,12 +41,13 @@ def _dense(features: int, gain: float = RELU_GAIN, name: str | None = None, dtyp
     return nn.Dense(features, kernel_init=_orth(gain), bias_init=nn.initializers.zeros, name=name, dtype=dtype)
 
 
-STRIDED_CONV: Literal["space_to_depth", "direct"] = "space_to_depth"
+STRIDED_CONV: Literal["space_to_depth", "direct"] = "direct"
 """How the GPU program computes a VALID convolution whose stride divides its kernel (the trunk's
-8x8/4 and 4x4/2): "space_to_depth" folds each s x s block of the input into channels and runs a
-stride-1 convolution of ceil(k/s)^2 taps (``_conv_space_to_depth``); "direct" hands cuDNN the
-strided convolution. Read when a program is traced; ``bench/learner_throughput.py
---strided-conv`` compares the two."""
+8x8/4 and 4x4/2): "direct" hands cuDNN the strided convolution; "space_to_depth" folds each
+s x s block of the input into channels and runs a stride-1 convolution of ceil(k/s)^2 taps
+(``_conv_space_to_depth``), the same function. Read when a program is traced. The default stays
+"direct" until ``bench/learner_throughput.py --strided-conv space_to_depth,direct`` on a GPU
+says which is faster (docs/benchmarks.md); the CPU program uses neither (``_conv_patches``)."""
 
 
 def _conv_xla(x: Array, w: Array, stride: int, pad: int) -> Array:
