@@ -5,6 +5,7 @@ inside the compiled ``lax.scan``; compile time is reported separately from the s
 
     python bench/env_throughput.py                       # the grid, PID, KIN obs
     python bench/env_throughput.py --envs 64 --agents 4 --variants sphere,cylinder,none,nocontact,jax
+    python bench/env_throughput.py --envs 32768 --agents 4 --variants jax_contacts --touching-ratio 4,2
 
 Variants: ``sphere`` (default env), ``cylinder`` (exact cylinder drone-drone proxy), ``none``
 (no drone-drone pairs, ground contacts only), ``nocontact`` (MJX with contacts disabled),
@@ -41,6 +42,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import envs  # noqa: E402
+from envs.maqc import contacts  # noqa: E402
 
 VARIANTS = {
     "sphere": dict(),
@@ -171,15 +173,22 @@ def main(argv=None):
     ap.add_argument("--solver", default=None, help="MJX constraint solver: newton (the env's) or cg")
     ap.add_argument("--iterations", type=int, default=None, help="solver iterations (env default 2)")
     ap.add_argument("--ls-iterations", type=int, default=None, help="line-search iterations (env default 4)")
+    ap.add_argument("--touching-ratio", default=str(contacts.TOUCHING_BATCH_RATIO),
+                    help="comma-separated: contacts.TOUCHING_BATCH_RATIO, the ratio between the sizes of the "
+                         "sub-batches of the touching (and the awake) envs")
     ap.add_argument("--json", default=None, help="append results as JSON lines to this file")
     args = ap.parse_args(argv)
+    ratios = [int(r) for r in args.touching_ratio.split(",")]
+    if min(ratios) < 2:
+        ap.error(f"--touching-ratio: each ratio must be an integer >= 2, got {args.touching_ratio!r}")
     dev = jax.devices()[0]
     print(f"# device: {dev.platform} {dev.device_kind}, jax {jax.__version__}, task {args.task}, action {args.action}, "
           f"jacobian {args.jacobian}, solver {args.solver or 'newton'} {args.iterations or 'default'} x "
           f"{args.ls_iterations or 'default'}", flush=True)
-    print("| variant | N | E | env steps/s | drone steps/s | compile s |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: |", flush=True)
-    for variant in args.variants.split(","):
+    print("| variant | N | E | touching ratio | env steps/s | drone steps/s | compile s |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |", flush=True)
+    for variant, ratio in ((v, r) for v in args.variants.split(",") for r in ratios):
+        contacts.TOUCHING_BATCH_RATIO = ratio  # read when the step is traced; each bench traces anew
         for n in map(int, args.agents.split(",")):
             env = make_env(args.task, n, args.action, variant, args.jacobian)
             if args.solver or args.iterations or args.ls_iterations:
@@ -189,13 +198,15 @@ def main(argv=None):
                 try:
                     comp, sps, finite = bench(env, e, steps, args.repeats, args.warmup)
                 except Exception as err:  # report and go on (e.g. out of memory)
-                    print(f"| {variant} | {n} | {e} | failed: {type(err).__name__}: {str(err)[:80]} | | |", flush=True)
+                    print(f"| {variant} | {n} | {e} | {ratio} | failed: {type(err).__name__}: {str(err)[:80]} | | |",
+                          flush=True)
                     continue
                 flag = "" if finite else " (non-finite!)"
-                print(f"| {variant} | {n} | {e} | {sps:,.0f}{flag} | {sps * n:,.0f} | {comp:.1f} |", flush=True)
+                print(f"| {variant} | {n} | {e} | {ratio} | {sps:,.0f}{flag} | {sps * n:,.0f} | {comp:.1f} |", flush=True)
                 if args.json:
                     with open(args.json, "a") as f:
                         f.write(json.dumps(dict(device=dev.device_kind, variant=variant, agents=n, envs=e, steps=steps,
+                                                touching_ratio=ratio,
                                                 env_steps_per_s=sps, compile_s=comp, action=args.action)) + "\n")
 
 

@@ -272,6 +272,10 @@ def test_drone_steps_solve_only_the_touching_envs_under_batch_axis():
     lay, c, n = env._contacts, env.c, env.c.aggr_phy_steps
     assert contacts.touching_batches(16, 1) == (1, 4, 16) and contacts.touching_batches(20) == (20,)
     assert contacts.touching_batches(32768) == (128, 512, 2048, 8192, 32768)
+    with pytest.MonkeyPatch.context() as mp:  # TOUCHING_BATCH_RATIO spaces the sizes
+        mp.setattr(contacts, "TOUCHING_BATCH_RATIO", 2)
+        assert contacts.touching_batches(1000) == (125, 250, 500, 1000)
+        assert contacts.touching_batches(1024, 64) == (64, 128, 256, 512, 1024)
 
     def once(d, axes, batch_axis=None):
         return contacts.drone_steps(lay, c, d, rpm, "PYB", env.cfg.solver_iterations, env.cfg.ls_iterations, n,

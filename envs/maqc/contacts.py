@@ -571,19 +571,25 @@ env's batched step its awake envs with sleeping landmarks (``compact_contacts``)
 a batch is small enough for the GPU to wait on kernel launches (the paper preset's E = 20), where
 a gather and a scatter would add kernels and save no time (not measured apart)."""
 
+TOUCHING_BATCH_RATIO = 4
+"""The ratio between consecutive sub-batch sizes (``touching_batches``): a smaller ratio fits the
+touching envs more tightly and compiles more copies of the solve, one a size
+(``bench/env_throughput.py --touching-ratio`` compares them)."""
+
 TOUCHING_AXIS = "touching_envs"
 """The ``vmap`` axis of the touching envs' sub-batch (``drone_steps``' ``batch_axis``)."""
 
 
 def touching_batches(size: int, smallest: int | None = None) -> tuple[int, ...]:
-    """The sub-batch sizes of a batch of ``size`` envs, ascending: ``size // 4``, ``size // 16``,
-    ... down to ``smallest`` (default ``MIN_TOUCHING_BATCH``), then ``size`` itself (the whole
-    batch, no gather)."""
+    """The sub-batch sizes of a batch of ``size`` envs, ascending: ``size // r``, ``size // r**2``,
+    ... (r = ``TOUCHING_BATCH_RATIO``) down to ``smallest`` (default ``MIN_TOUCHING_BATCH``), then
+    ``size`` itself (the whole batch, no gather)."""
     smallest = MIN_TOUCHING_BATCH if smallest is None else smallest
-    sizes, k = [size], size // 4
+    r = TOUCHING_BATCH_RATIO
+    sizes, k = [size], size // r
     while k >= max(smallest, 1):
         sizes.insert(0, k)
-        k //= 4
+        k //= r
     return tuple(sizes)
 
 
