@@ -12,6 +12,7 @@ x N agents (4000 images for N = 4); 20 steps are scanned inside one compiled cal
     python bench/learner_throughput.py --variants trvae --anchor given,encoded   # the anchor's posterior given or not
     python bench/learner_throughput.py --variants trvae --encoder-update joint,separate   # ReprConfig.encoder_update
     python bench/learner_throughput.py --variants trvae --strided-conv space_to_depth,direct   # networks.STRIDED_CONV
+    python bench/learner_throughput.py --variants trvae --flat-optimizer false,true   # TrainConfig.flat_optimizer
 
 With ``--seeds K`` the step is ``vmap``-ed over K independent parameter sets and minibatches (the
 trainer's seed axis), and images/s counts all K: per-image cost against K = 1 says what batching
@@ -55,8 +56,8 @@ from trvae_jax.trainer import apply_grads, make_optimizer, minibatch_grads, opti
 
 
 def bench(variant, pairs, n, steps=20, repeats=3, precision="fp32", seeds=1, seeds_learner="vmap", anchor="given",
-          encoder_update="joint"):
-    cfg = config.make_config("paper", variant=variant, agents=n, precision=precision,
+          encoder_update="joint", flat_optimizer=False):
+    cfg = config.make_config("paper", variant=variant, agents=n, precision=precision, flat_optimizer=flat_optimizer,
                              repr={"encoder_update": encoder_update})
     model = make_model(cfg, 3)
     groups = optimizer_groups(cfg, model)
@@ -153,6 +154,8 @@ def main(argv=None):
     ap.add_argument("--strided-conv", default=networks.STRIDED_CONV,
                     help="comma-separated: space_to_depth, direct (networks.STRIDED_CONV: the GPU form of the trunk's "
                          "strided convolutions)")
+    ap.add_argument("--flat-optimizer", default="false",
+                    help="comma-separated: false, true (TrainConfig.flat_optimizer: each group's optimiser on one vector)")
     ap.add_argument("--cost", action="store_true", help="add XLA's flops and bytes per step (one seed) and their rates")
     args = ap.parse_args(argv)
     dev = jax.devices()[0]
@@ -167,27 +170,32 @@ def main(argv=None):
     updates = args.encoder_update.split(",")
     if set(updates) - set(config.ENCODER_UPDATES):
         ap.error(f"--encoder-update takes {', '.join(config.ENCODER_UPDATES)}; got {args.encoder_update!r}")
+    flats = [{"false": False, "true": True}.get(f) for f in args.flat_optimizer.split(",")]
+    if None in flats:
+        ap.error(f"--flat-optimizer takes false, true; got {args.flat_optimizer!r}")
     forms = args.strided_conv.split(",")
     if set(forms) - {"space_to_depth", "direct"}:
         ap.error(f"--strided-conv takes space_to_depth, direct; got {args.strided_conv!r}")
     extra = " GFLOP per step | GB per step | TFLOP/s | TB/s |" if args.cost else ""
-    print("| variant | precision | seeds | seeds learner | anchor | encoder update | strided conv | images per step and seed | "
+    print("| variant | precision | seeds | seeds learner | anchor | encoder update | strided conv | flat optimizer | "
+          "images per step and seed | "
           "images/s, all seeds | ms per step | compile s |" + extra)
-    print("| --- | --- | ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: |" + " ---: |" * (4 * args.cost), flush=True)
+    print("| --- | --- | ---: | --- | --- | --- | --- | --- | ---: | ---: | ---: | ---: |" + " ---: |" * (4 * args.cost), flush=True)
     for v in args.variants.split(","):
         for p in map(int, args.pairs.split(",")):
             for prec in args.precision.split(","):
                 for k in map(int, args.seeds.split(",")):
                     for mode in modes if k > 1 else ["-"]:
-                        for anc, upd, form in ((a, u, f) for a in anchors for u in updates for f in forms):
+                        for anc, upd, form, flat in ((a, u, f, fl) for a in anchors for u in updates for f in forms
+                                                     for fl in flats):
                             networks.STRIDED_CONV = form  # read at trace time; each bench traces anew
                             jax.clear_caches()
                             comp, ips, ms, (flops, nbytes) = bench(
                                 v, p, args.agents, steps=args.steps, repeats=args.repeats, precision=prec, seeds=k,
-                                seeds_learner=mode, anchor=anc, encoder_update=upd)
+                                seeds_learner=mode, anchor=anc, encoder_update=upd, flat_optimizer=flat)
                             cols = (f" {flops / 1e9:.1f} | {nbytes / 1e9:.2f} | {flops / ms / 1e9:.3g} | "
                                     f"{nbytes / ms / 1e9:.3g} |") if args.cost else ""
-                            print(f"| {v} | {prec} | {k} | {mode} | {anc} | {upd} | {form} | {p * args.agents} | {ips:,.0f} | "
+                            print(f"| {v} | {prec} | {k} | {mode} | {anc} | {upd} | {form} | {flat} | {p * args.agents} | {ips:,.0f} | "
                                   f"{ms:.1f} | {comp:.1f} |" + cols, flush=True)
 
 

@@ -61,6 +61,7 @@ def test_paper_preset_is_the_spec_table():
     (dict(ppo={"policy_lr_warmup_iters": 1.5}), "ppo.policy_lr_warmup_iters must be an integer >= 0"),
     (dict(variant="mat", ppo={"critic_warmup_iters": 2}), "MAT's critic is part of its one transformer"),
     (dict(repr={"encoder_update": "sequential"}), "repr.encoder_update must be 'joint' or 'separate'"),
+    (dict(flat_optimizer="yes"), "flat_optimizer must be true or false, got 'yes'"),
 ])
 def test_validate_names_the_problem(bad, match):
     with pytest.raises(config.ConfigError, match=match):
@@ -178,6 +179,56 @@ def test_separate_encoder_update_steps_each_loss_through_its_own_adam():
     frozen, _ = jax.jit(lambda p, g: apply_grads(warm_opt, p, warm_opt.init(optimizer_view(p, groups)), g))(params, grads)
     np.testing.assert_array_equal(leaves(frozen["encoder"]), leaves(params["encoder"]))
     assert np.abs(leaves(frozen["critic"]) - leaves(params["critic"])).max() > 0
+
+
+def test_flat_optimizer_steps_as_the_leafwise_one():
+    """flat_optimizer: each group's clip, weight decay and Adam on its parameters as one vector.
+    The first step is the closed form -lr c / (|c| + eps) of the group-clipped gradient c (with
+    the decoder's decay added before Adam), and three steps match the leaf-by-leaf optimiser's;
+    the state holds one vector per group and moment instead of one per leaf."""
+    cfg = _tiny("trvae")
+    flat_cfg = dataclasses.replace(cfg, flat_optimizer=True)
+    model = make_model(cfg, 3)
+    params = model.init(jax.random.PRNGKey(1), 2)
+    n = len(jax.tree.leaves(params))
+
+    def noise(i, scale):
+        return jax.tree.unflatten(jax.tree.structure(params), [
+            jax.random.normal(k, x.shape) * scale for k, x in zip(jax.random.split(jax.random.PRNGKey(2 + i), n),
+                                                                  jax.tree.leaves(params))])
+
+    # first: entries near Adam's eps and one spike of 10 per group, so that the clip's factor (and the
+    # decoder's decay) shape the step; then a large (clipped) and a small gradient
+    spiky = jax.tree.map(lambda x: x.at[(0,) * x.ndim].set(10.0), noise(0, 3e-6))
+    grads = [spiky, noise(1, 0.3), noise(2, 0.001)]
+    leaves = lambda t: np.concatenate([np.ravel(x) for x in jax.tree.leaves(t)])  # noqa: E731
+    out = {}
+    for name, c in (("leafwise", cfg), ("flat", flat_cfg)):
+        opt = make_optimizer(c, model.groups)
+        p, state = params, opt.init(params)
+        firsts = []
+        for g in grads:
+            p, state = jax.jit(lambda p, s, g: apply_grads(opt, p, s, g))(p, state, g)
+            firsts.append(p)
+        out[name] = (firsts, state)
+    for a, b in zip(out["leafwise"][0], out["flat"][0]):  # within 2 float32 spacings of weights below 2
+        np.testing.assert_allclose(leaves(b), leaves(a), rtol=0, atol=2.5e-7)
+    lrs = {"actor": cfg.ppo.actor_lr, "critic": cfg.ppo.critic_lr, "encoder": cfg.repr.encoder_lr,
+           "decoder": cfg.repr.decoder_lr}
+    clip, eps, wd = cfg.ppo.max_grad_norm, cfg.ppo.adam_eps, cfg.repr.decoder_weight_decay
+    first = out["flat"][0][0]
+    for group in model.groups:
+        g, w = leaves(grads[0][group]), leaves(params[group])
+        c = g * min(1.0, clip / np.linalg.norm(g))
+        if group == "decoder":
+            c = c + wd * w
+        want = -lrs[group] * c / (np.abs(c) + eps)
+        assert np.median(np.abs(want)) < 0.5 * lrs[group]  # the clip's factor matters, not only c's sign
+        np.testing.assert_allclose(leaves(first[group]), w + want, rtol=0, atol=2.5e-7)
+    n_leaves = lambda s: len(jax.tree.leaves(s))  # noqa: E731
+    assert n_leaves(out["flat"][1]) < n_leaves(out["leafwise"][1])
+    flat_mu = [x for x in jax.tree.leaves(out["flat"][1]) if x.ndim == 1 and x.size > 1000]
+    assert len(flat_mu) == 2 * len(model.groups)  # mu and nu, one vector each per group
 
 
 def test_separate_encoder_update_needs_an_encoder():

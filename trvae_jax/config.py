@@ -200,6 +200,12 @@ class TrainConfig:
     (docs/benchmarks.md, "Members in one program"), except where the seeds are spread over
     devices (``device_mode='members'``), whose loop would run one device at a time: 'vmap' there.
     ``learner_loop`` says which ran. A program of one seed has no seed axis: nothing changes."""
+    flat_optimizer: bool = False
+    """Each parameter group's clip and Adam update its parameters as one concatenated vector
+    (``optax.flatten``) instead of leaf by leaf: one norm reduction and one update a group, where a
+    GPU otherwise launches a few small kernels per leaf. The same update up to the rounding of the
+    norm's sum. An option until a GPU measures what it saves (``bench/learner_throughput.py
+    --flat-optimizer``); a checkpoint resumes only under the setting it was saved with."""
 
     @property
     def task_name(self) -> str:
@@ -541,6 +547,8 @@ def validate(cfg: TrainConfig) -> None:
     if cfg.env.backend != "mjx" and cfg.env.contact_solve != EnvOptions.contact_solve:
         raise ConfigError(f"env.contact_solve={cfg.env.contact_solve!r} picks how MJX solves contacts, and "
                           f"env.backend={cfg.env.backend!r} does not use MJX: add --set env.backend=mjx")
+    if not isinstance(cfg.flat_optimizer, bool):
+        raise ConfigError(f"flat_optimizer must be true or false, got {cfg.flat_optimizer!r}")
     if cfg.seeds_learner not in SEEDS_LEARNERS:
         raise ConfigError(f"seeds_learner must be {' or '.join(map(repr, SEEDS_LEARNERS))}, got {cfg.seeds_learner!r}")
     if cfg.seeds_learner == "loop" and cfg.devices > 1 and cfg.device_mode == "members":

@@ -92,7 +92,8 @@ def policy_lr_factor(cfg: TrainConfig, count: jax.Array) -> jax.Array:
 
 def make_optimizer(cfg: TrainConfig, groups: tuple[str, ...],
                    policy_groups: tuple[str, ...] = ()) -> optax.GradientTransformation:
-    """One clip(0.5) -> [decoder weight decay] -> Adam(eps 1e-6) chain per parameter group (spec §8).
+    """One clip(0.5) -> [decoder weight decay] -> Adam(eps 1e-6) chain per parameter group (spec §8),
+    on the group's parameters as one vector with ``cfg.flat_optimizer``.
 
     ``policy_groups`` (the model's export groups) follow ``policy_lr_factor`` when the config asks
     for a warm-up; without one every rate is a constant (and the optimiser state has no count).
@@ -113,7 +114,7 @@ def make_optimizer(cfg: TrainConfig, groups: tuple[str, ...],
         if warmup and params_of in policy_groups:
             lr = functools.partial(lambda base, count: base * policy_lr_factor(cfg, count), lr)
         parts.append(optax.adam(lr, b1=0.9, b2=0.999, eps=pc.adam_eps))
-        return optax.chain(*parts)
+        return optax.flatten(optax.chain(*parts)) if cfg.flat_optimizer else optax.chain(*parts)
 
     labels = lambda params: {g: jax.tree.map(lambda _: g, params[g]) for g in params}  # noqa: E731
     return optax.multi_transform({g: chain(g) for g in groups}, labels)
