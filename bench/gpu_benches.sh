@@ -12,9 +12,9 @@
 # (seeds_learner) and 5, 10 and 40 seeds in one program against one, the learner's bf16 A/B and
 # its seed-batching, its profile by network layer and pass, the two baselines' end-to-end
 # throughput, the physics of backend="jax_contacts" against MJX's (then the vision env on it), the
-# closed form's drones-only scene with and without compact_contacts,
-# and a paper-preset TRVAE iteration with each of the two, the closed form also with sleeping
-# landmarks.
+# closed form's drones-only and sleeping-landmark scenes with compact_contacts' sub-batch sizes a
+# factor 4 and 2 apart, and a paper-preset TRVAE iteration with each of the two backends, the
+# closed form also with sleeping landmarks.
 # Each bench has its own timeout, cut to what is left before DEADLINE_S (seconds of this script,
 # default 580), so that one that hangs cannot eat the call and the last ones are skipped cleanly.
 set -u
@@ -122,6 +122,8 @@ g_profile() {
   # conv1 ran on a generic engine at 1d4fd8f) against the input folded to stride 1 (space_to_depth)
   run 120 python3 bench/learner_throughput.py --variants trvae,pixels --precision fp32,bf16 \
     --strided-conv direct,space_to_depth
+  # then each parameter group's optimiser on one vector (TrainConfig.flat_optimizer): fewer kernels
+  run 80 python3 bench/learner_throughput.py --variants trvae --precision fp32,bf16 --flat-optimizer false,true
   for p in fp32 bf16; do for f in direct space_to_depth; do
     run 90 python3 bench/profile_top.py learner --precision "$p" --strided-conv "$f" --top 12 --depth 3
   done; done
@@ -145,13 +147,14 @@ g_contacts() {
   g_vision
 }
 g_compact() {
-  # compact_contacts (the default) against the whole batch's path: the closed form's drones-only
-  # scene with the solve in the touching envs' sub-batch (issue 15's >= 10M env steps/s), then the
-  # landmarks' scene with sleeping landmarks, the awake envs' full scene in a sub-batch
-  run 200 python3 bench/env_throughput.py --envs 8192,32768 --agents 4 --variants jax_contacts_all,jax_contacts \
-    --repeats 2
-  run 200 python3 bench/env_throughput.py --envs 8192,32768 --agents 4 \
-    --variants landmarks_jax_contacts_sleep_all,landmarks_jax_contacts_sleep --repeats 2
+  # compact_contacts' sub-batches (the default; against the whole batch's path at c6943d8 and
+  # 1d4fd8f, docs/benchmarks.md) with sizes a factor 4 apart (TOUCHING_BATCH_RATIO's default)
+  # and 2: the closed form's drones-only scene (issue 15's >= 10M env steps/s), then the
+  # landmarks' scene with sleeping landmarks, whose E = 32,768 the 200 s cut at 1d4fd8f
+  run 200 python3 bench/env_throughput.py --envs 8192,32768 --agents 4 --variants jax_contacts \
+    --touching-ratio 4,2 --repeats 2
+  run 250 python3 bench/env_throughput.py --envs 32768 --agents 4 --variants landmarks_jax_contacts_sleep \
+    --touching-ratio 4,2 --repeats 2
 }
 g_vision() {
   # the vision env on training's physics (issue 15's >= 1M env steps/s at N = 4; N = 16 to report)
