@@ -70,10 +70,11 @@ def _conv_space_to_depth(x: Array, w: Array, s: int) -> Array:
     k, c, f = w.shape[0], w.shape[2], w.shape[3]
     m = k // s
     ho, wo = (x.shape[1] - k) // s + 1, (x.shape[2] - k) // s + 1
-    hq, wq = ho + m - 1, wo + m - 1
-    xq = x[:, :hq * s, :wq * s].reshape(-1, hq, s, wq, s, c).transpose(0, 1, 3, 2, 4, 5).reshape(-1, hq, wq, s * s * c)
-    wq_ = w.reshape(m, s, m, s, c, f).transpose(0, 2, 1, 3, 4, 5).reshape(m, m, s * s * c, f)
-    return jax.lax.conv_general_dilated(xq, wq_, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    rows, cols = ho + m - 1, wo + m - 1  # the folded input's, each of s x s pixels
+    x_folded = (x[:, :rows * s, :cols * s].reshape(-1, rows, s, cols, s, c).transpose(0, 1, 3, 2, 4, 5)
+                .reshape(-1, rows, cols, s * s * c))
+    w_folded = w.reshape(m, s, m, s, c, f).transpose(0, 2, 1, 3, 4, 5).reshape(m, m, s * s * c, f)
+    return jax.lax.conv_general_dilated(x_folded, w_folded, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
 def _conv_patches(x: Array, w: Array, stride: int, pad: int) -> Array:
