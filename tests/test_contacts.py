@@ -276,6 +276,9 @@ def test_drone_steps_solve_only_the_touching_envs_under_batch_axis():
         mp.setattr(contacts, "TOUCHING_BATCH_RATIO", 2)
         assert contacts.touching_batches(1000) == (125, 250, 500, 1000)
         assert contacts.touching_batches(1024, 64) == (64, 128, 256, 512, 1024)
+        mp.setattr(contacts, "TOUCHING_BATCH_RATIO", 1)  # would never shrink: refused by name
+        with pytest.raises(ValueError, match="TOUCHING_BATCH_RATIO must be an integer >= 2, got 1"):
+            contacts.touching_batches(1024)
 
     def once(d, axes, batch_axis=None):
         return contacts.drone_steps(lay, c, d, rpm, "PYB", env.cfg.solver_iterations, env.cfg.ls_iterations, n,

@@ -265,6 +265,9 @@ def test_strided_conv_form_decides_the_gpu_programs_strides(monkeypatch, form, s
     text = jax.jit(jax.grad(lambda p: enc.apply(p, img)[0].sum())).trace(pe).lower(lowering_platforms=("cuda",)).as_text()
     assert set(re.findall(r"stablehlo\.convolution.*?stride = (\[[0-9, ]+\])", text)) == strides
     jax.clear_caches()
+    monkeypatch.setattr(nets, "STRIDED_CONV", "folded")
+    with pytest.raises(ValueError, match="STRIDED_CONV must be 'space_to_depth' or 'direct', got 'folded'"):
+        nets._conv_xla(jnp.zeros((1, 8, 8, 1)), jnp.zeros((4, 4, 1, 1)), 4, 0)
 
 
 def test_image_networks_lower_to_convolutions_on_gpu_and_to_none_on_cpu():

@@ -51,6 +51,8 @@ says which is faster (docs/benchmarks.md); the CPU program uses neither (``_conv
 
 
 def _conv_xla(x: Array, w: Array, stride: int, pad: int) -> Array:
+    if STRIDED_CONV not in ("space_to_depth", "direct"):
+        raise ValueError(f"networks.STRIDED_CONV must be 'space_to_depth' or 'direct', got {STRIDED_CONV!r}")
     k = w.shape[0]
     if STRIDED_CONV == "space_to_depth" and stride > 1 and pad == 0 and k % stride == 0:
         return _conv_space_to_depth(x, w, stride)

@@ -586,6 +586,8 @@ def touching_batches(size: int, smallest: int | None = None) -> tuple[int, ...]:
     ``size`` itself (the whole batch, no gather)."""
     smallest = MIN_TOUCHING_BATCH if smallest is None else smallest
     r = TOUCHING_BATCH_RATIO
+    if isinstance(r, bool) or not isinstance(r, int) or r < 2:
+        raise ValueError(f"contacts.TOUCHING_BATCH_RATIO must be an integer >= 2, got {r!r}")
     sizes, k = [size], size // r
     while k >= max(smallest, 1):
         sizes.insert(0, k)
