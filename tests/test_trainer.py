@@ -205,12 +205,13 @@ def test_flat_optimizer_steps_as_the_leafwise_one():
     out = {}
     for name, c in (("leafwise", cfg), ("flat", flat_cfg)):
         opt = make_optimizer(c, model.groups)
+        step = jax.jit(lambda p, s, g, opt=opt: apply_grads(opt, p, s, g))  # one compile for the 3 steps
         p, state = params, opt.init(params)
-        firsts = []
+        after_each = []
         for g in grads:
-            p, state = jax.jit(lambda p, s, g: apply_grads(opt, p, s, g))(p, state, g)
-            firsts.append(p)
-        out[name] = (firsts, state)
+            p, state = step(p, state, g)
+            after_each.append(p)
+        out[name] = (after_each, state)
     for a, b in zip(out["leafwise"][0], out["flat"][0]):  # within 2 float32 spacings of weights below 2
         np.testing.assert_allclose(leaves(b), leaves(a), rtol=0, atol=2.5e-7)
     lrs = {"actor": cfg.ppo.actor_lr, "critic": cfg.ppo.critic_lr, "encoder": cfg.repr.encoder_lr,
