@@ -178,7 +178,7 @@ def main(argv=None):
                          "sub-batches of the touching (and the awake) envs")
     ap.add_argument("--json", default=None, help="append results as JSON lines to this file")
     args = ap.parse_args(argv)
-    ratios = [int(r) for r in args.touching_ratio.split(",")]
+    ratios = [int(r) if r.strip().isdigit() else 0 for r in args.touching_ratio.split(",")]
     if min(ratios) < 2:
         ap.error(f"--touching-ratio: each ratio must be an integer >= 2, got {args.touching_ratio!r}")
     dev = jax.devices()[0]

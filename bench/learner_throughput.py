@@ -174,8 +174,8 @@ def main(argv=None):
     if None in flats:
         ap.error(f"--flat-optimizer takes false, true; got {args.flat_optimizer!r}")
     forms = args.strided_conv.split(",")
-    if set(forms) - {"space_to_depth", "direct"}:
-        ap.error(f"--strided-conv takes space_to_depth, direct; got {args.strided_conv!r}")
+    if set(forms) - set(networks.STRIDED_CONV_FORMS):
+        ap.error(f"--strided-conv takes {', '.join(networks.STRIDED_CONV_FORMS)}; got {args.strided_conv!r}")
     extra = " GFLOP per step | GB per step | TFLOP/s | TB/s |" if args.cost else ""
     print("| variant | precision | seeds | seeds learner | anchor | encoder update | strided conv | flat optimizer | "
           "images per step and seed | "

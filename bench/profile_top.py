@@ -233,7 +233,7 @@ def main(argv=None):
                     help="the env workload's actions")
     ap.add_argument("--precision", default="fp32", choices=config.PRECISIONS,
                     help="learner: the image networks' compute dtype")
-    ap.add_argument("--strided-conv", default=networks.STRIDED_CONV, choices=["space_to_depth", "direct"],
+    ap.add_argument("--strided-conv", default=networks.STRIDED_CONV, choices=networks.STRIDED_CONV_FORMS,
                     help="learner: networks.STRIDED_CONV, the GPU form of the trunk's strided convolutions")
     ap.add_argument("--hub-solve", default=None, choices=contact_solver.HUB_SOLVES, help="with --set contact_solve=blocks: library or blocked")
     args = ap.parse_args(argv)

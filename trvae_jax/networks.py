@@ -41,6 +41,7 @@ def _dense(features: int, gain: float = RELU_GAIN, name: str | None = None, dtyp
     return nn.Dense(features, kernel_init=_orth(gain), bias_init=nn.initializers.zeros, name=name, dtype=dtype)
 
 
+STRIDED_CONV_FORMS = ("space_to_depth", "direct")
 STRIDED_CONV: Literal["space_to_depth", "direct"] = "direct"
 """How the GPU program computes a VALID convolution whose stride divides its kernel (the trunk's
 8x8/4 and 4x4/2): "direct" hands cuDNN the strided convolution; "space_to_depth" folds each
@@ -51,8 +52,9 @@ says which is faster (docs/benchmarks.md); the CPU program uses neither (``_conv
 
 
 def _conv_xla(x: Array, w: Array, stride: int, pad: int) -> Array:
-    if STRIDED_CONV not in ("space_to_depth", "direct"):
-        raise ValueError(f"networks.STRIDED_CONV must be 'space_to_depth' or 'direct', got {STRIDED_CONV!r}")
+    if STRIDED_CONV not in STRIDED_CONV_FORMS:
+        raise ValueError(f"networks.STRIDED_CONV must be {' or '.join(map(repr, STRIDED_CONV_FORMS))}, "
+                         f"got {STRIDED_CONV!r}")
     k = w.shape[0]
     if STRIDED_CONV == "space_to_depth" and stride > 1 and pad == 0 and k % stride == 0:
         return _conv_space_to_depth(x, w, stride)
