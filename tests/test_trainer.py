@@ -186,8 +186,8 @@ def test_flat_optimizer_steps_as_the_leafwise_one():
     The first step is the closed form -lr c / (|c| + eps) of the group-clipped gradient c (with
     the decoder's decay added before Adam), and three steps match the leaf-by-leaf optimiser's;
     the state holds one vector per group and moment instead of one per leaf."""
-    cfg = _tiny("trvae")
-    flat_cfg = dataclasses.replace(cfg, flat_optimizer=True)
+    flat_cfg = _tiny("trvae", flat_optimizer=True)
+    cfg = dataclasses.replace(flat_cfg, flat_optimizer=False)
     model = make_model(cfg, 3)
     params = model.init(jax.random.PRNGKey(1), 2)
     n = len(jax.tree.leaves(params))

@@ -200,12 +200,15 @@ class TrainConfig:
     (docs/benchmarks.md, "Members in one program"), except where the seeds are spread over
     devices (``device_mode='members'``), whose loop would run one device at a time: 'vmap' there.
     ``learner_loop`` says which ran. A program of one seed has no seed axis: nothing changes."""
-    flat_optimizer: bool = False
+    flat_optimizer: bool = True
     """Each parameter group's clip and Adam update its parameters as one concatenated vector
     (``optax.flatten``) instead of leaf by leaf: one norm reduction and one update a group, where a
     GPU otherwise launches a few small kernels per leaf. The same update up to the rounding of the
-    norm's sum. An option until a GPU measures what it saves (``bench/learner_throughput.py
-    --flat-optimizer``); a checkpoint resumes only under the setting it was saved with."""
+    norm's sum, so a run's method name ignores it (``report``). The default since the learner's A/B
+    on an H100 and this CPU (docs/benchmarks.md: a faster step and a faster compile on both);
+    ``false`` is the leafwise chain that every run before that commit used. A checkpoint resumes
+    only under the setting it was saved with: an older run continues with ``--set
+    flat_optimizer=false``."""
 
     @property
     def task_name(self) -> str:

@@ -42,13 +42,15 @@ def _dense(features: int, gain: float = RELU_GAIN, name: str | None = None, dtyp
 
 
 STRIDED_CONV_FORMS = ("space_to_depth", "direct")
-STRIDED_CONV: Literal["space_to_depth", "direct"] = "direct"
+STRIDED_CONV: Literal["space_to_depth", "direct"] = "space_to_depth"
 """How the GPU program computes a VALID convolution whose stride divides its kernel (the trunk's
 8x8/4 and 4x4/2): "direct" hands cuDNN the strided convolution; "space_to_depth" folds each
 s x s block of the input into channels and runs a stride-1 convolution of ceil(k/s)^2 taps
-(``_conv_space_to_depth``), the same function. Read when a program is traced. The default stays
-"direct" until ``bench/learner_throughput.py --strided-conv space_to_depth,direct`` on a GPU
-says which is faster (docs/benchmarks.md); the CPU program uses neither (``_conv_patches``)."""
+(``_conv_space_to_depth``), the same function up to rounding. Read when a program is traced.
+"space_to_depth" is the default since ``bench/learner_throughput.py --strided-conv
+space_to_depth,direct`` on an H100 found it faster in fp32 and bf16 and quicker to compile
+(docs/benchmarks.md); GPU runs before that commit used "direct". The CPU program uses neither
+(``_conv_patches``)."""
 
 
 def _conv_xla(x: Array, w: Array, stride: int, pad: int) -> Array:

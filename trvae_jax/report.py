@@ -32,8 +32,9 @@ PAPER = {
                      "pixels": (-55.0, None)},
 }
 # Config fields that never make a method different (bookkeeping, budget, seeds, sizes of logs).
+# ``seeds_learner`` and ``flat_optimizer`` change how an update is computed, not what it is.
 _IGNORED = ("seed", "num_seeds", "total_steps", "preset", "memory_budget_gb", "devices", "device_mode", "seeds_learner",
-            "log.", "task", "agents", "action", "variant")
+            "flat_optimizer", "log.", "task", "agents", "action", "variant")
 # The physics that method names are relative to: MuJoCo MJX's contacts, what the rows before
 # training's switch to the closed form (config.TrainConfig.env) ran on. Fixed, so that a row's name
 # never changes with a default: a run on the closed form is ``...[env.backend=jax_contacts,...]``.
