@@ -2,15 +2,16 @@
 # Short GPU measurements in one device call (or after a long run, in what is left of the call):
 #   bash bench/gpu_benches.sh [DEADLINE_S [GROUPS]]
 # GROUPS (quoted, space-separated) picks and orders: cmdbuf replay rollout latency nnls graphs
-# solver members learner profile baselines contacts compact vision backends. The default runs all but
-# vision (which contacts holds), in this order: paper-preset TRVAE iterations with sleeping
+# solver members learner profile iteration baselines contacts compact vision backends. The
+# default runs all but vision (which contacts holds), in this order: paper-preset TRVAE iterations with sleeping
 # landmarks under XLA's default CUDA graphs and with its loops and conds in them too; without and
 # with the landmarks' fall replayed; the rollout step on training's physics (env, policy, both;
 # issue 15's <= 1 ms); the block solve's Newton loop at the paper preset's E = 20 (MJX's
 # while_loop against a fixed count; the DYN layer's NNLS under a vmap over seeds; then both loops
 # with XLA's while loops in CUDA graphs), the learner's step at 5 seeds vmapped and looped
 # (seeds_learner) and 5, 10 and 40 seeds in one program against one, the learner's bf16 A/B and
-# its seed-batching, its profile by network layer and pass, the two baselines' end-to-end
+# its seed-batching, its profile by network layer and pass, whole TRVAE iterations with the learner's
+# older and current forms, the two baselines' end-to-end
 # throughput, the physics of backend="jax_contacts" against MJX's (then the vision env on it), the
 # closed form's drones-only and sleeping-landmark scenes with compact_contacts' sub-batch sizes a
 # factor 4 and 2 apart, and a paper-preset TRVAE iteration with each of the two backends, the
@@ -19,7 +20,7 @@
 # default 580), so that one that hangs cannot eat the call and the last ones are skipped cleanly.
 set -u
 deadline=${1:-580}
-all_groups="cmdbuf replay rollout latency nnls graphs solver members learner profile baselines contacts compact vision backends"
+all_groups="cmdbuf replay rollout latency nnls graphs solver members learner profile iteration baselines contacts compact vision backends"
 groups=${2:-${all_groups/ vision/}}
 for g in $groups; do
   case " $all_groups " in *" $g "*) ;; *) echo "unknown group: $g (the groups: $all_groups)" >&2; exit 2 ;; esac
@@ -117,16 +118,28 @@ g_learner() {
   run 60 python3 bench/learner_throughput.py --variants trvae --seeds 5 | tail -1
 }
 g_profile() {
-  # where the TRVAE learner step's time goes, by network, layer and pass (issue 15's 1.2M images/s);
-  # first cuDNN's strided form of the trunk's strided convs (networks.STRIDED_CONV's default; its bf16
-  # conv1 ran on a generic engine at 1d4fd8f) against the input folded to stride 1 (space_to_depth)
-  run 120 python3 bench/learner_throughput.py --variants trvae,pixels --precision fp32,bf16 \
-    --strided-conv direct,space_to_depth
-  # then each parameter group's optimiser on one vector (TrainConfig.flat_optimizer): fewer kernels
-  run 80 python3 bench/learner_throughput.py --variants trvae --precision fp32,bf16 --flat-optimizer false,true
-  for p in fp32 bf16; do for f in direct space_to_depth; do
-    run 90 python3 bench/profile_top.py learner --precision "$p" --strided-conv "$f" --top 12 --depth 3
-  done; done
+  # where the TRVAE learner step's time goes, by network, layer and pass (issue 15's 1.2M images/s).
+  # At 3a73787 each of the trunk's strided convs folded to stride 1 (networks.STRIDED_CONV =
+  # "space_to_depth") and each parameter group's optimiser on one vector (TrainConfig.flat_optimizer)
+  # was timed alone (docs/benchmarks.md); both are the defaults since. First the four combinations in
+  # bf16 (issue 15's precision) and the defaults in fp32, then the defaults' profiles
+  run 150 python3 bench/learner_throughput.py --variants trvae --precision bf16 \
+    --strided-conv direct,space_to_depth --flat-optimizer false,true
+  run 40 python3 bench/learner_throughput.py --variants trvae --precision fp32 | tail -1
+  for p in bf16 fp32; do
+    run 90 python3 bench/profile_top.py learner --precision "$p" --top 12 --depth 3
+  done
+}
+g_iteration() {
+  # whole paper-preset TRVAE iterations (the rows' scene: closed-form contacts, sleeping landmarks)
+  # with the learner's forms before 3a73787's A/Bs (direct strided convs, leafwise optimiser) and
+  # with the defaults since: what they change end to end, compile included (issue 15's 2 min seed)
+  local jcs="--set env.sleeping_landmarks=true"
+  # shellcheck disable=SC2086  # $jcs holds a --set pair
+  run 130 python3 bench/train_throughput.py --variant trvae $jcs --strided-conv direct --set flat_optimizer=false \
+    --iters-per-chunk 5 --chunks 4 | tail -1
+  # shellcheck disable=SC2086
+  run 130 python3 bench/train_throughput.py --variant trvae $jcs --iters-per-chunk 5 --chunks 4 | tail -1
 }
 g_baselines() {
   # the minibatch step alone (MA2CL's with its auxiliary step; the paper: MA-TRVAE trains about 20 %

@@ -36,6 +36,7 @@ echo "commit ${TRVAE_JAX_COMMIT:-unstamped} (the copy's git: $(git rev-parse --s
 python3 train.py "$@" --run-dir "$dir" "${resume[@]}" --time-limit "$((limit - (SECONDS - t0)))" \
   --set log.keep_checkpoints=1
 rc=$?
+list_cache
 if [ -n "${OUT:-}" ]; then
   # NO_CACHE_PACK=1: a calling script packs the cache once, after its last call
   extra=(); tmp=$(mktemp -d)

@@ -23,3 +23,10 @@ pack_cache() {  # pack_cache DIR: .jax_cache as DIR/jax-cache-gpu.tgz, unless it
   tar czf "$1/jax-cache-gpu.tgz" -C .jax_cache . || { rm -f "$1/jax-cache-gpu.tgz"; return 0; }
   [ "$(stat -c %s "$1/jax-cache-gpu.tgz")" -le "$PART_BYTES" ] || rm -f "$1/jax-cache-gpu.tgz"
 }
+
+list_cache() {  # the programs in .jax_cache, newest first: did this call's compile write its entry?
+  # (on 2026-12-25 a resumed 5-seed program compiled anew; the cache packed before held no entry for it)
+  [ -d .jax_cache ] || { echo "XLA cache: none"; return 0; }
+  echo "XLA cache entries (bytes, time, program):"
+  find .jax_cache -maxdepth 1 -name '*-cache' -printf '  %s %TH:%TM %f\n' | sort -k2 -r | cut -c1-120
+}

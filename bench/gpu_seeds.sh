@@ -41,6 +41,7 @@ vflag=(); [ -n "$variants" ] && vflag=(--variant "${variants// /,}")
 python3 train.py "$@" "${vflag[@]}" --seeds "${seeds// /,}" --run-dir "runs/$name-s{seed}" --resume --time-limit "$left" \
   --set log.keep_checkpoints=1
 rc=$?
+list_cache
 if [ -n "${OUT:-}" ] && [ -z "${NO_PACK_RUNS:-}" ]; then
   dirs=()
   for n in "${names[@]}"; do

@@ -50,15 +50,16 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from envs.core import Observation  # noqa: E402
-from trvae_jax import config, networks  # noqa: E402
+from trvae_jax import config, networks, variants  # noqa: E402
 from trvae_jax.model import make_model  # noqa: E402
 from trvae_jax.trainer import apply_grads, make_optimizer, minibatch_grads, optimizer_groups, optimizer_view  # noqa: E402
 
 
 def bench(variant, pairs, n, steps=20, repeats=3, precision="fp32", seeds=1, seeds_learner="vmap", anchor="given",
-          encoder_update="joint", flat_optimizer=False):
-    cfg = config.make_config("paper", variant=variant, agents=n, precision=precision, flat_optimizer=flat_optimizer,
-                             repr={"encoder_update": encoder_update})
+          encoder_update="joint", flat_optimizer=None):
+    flat = {} if flat_optimizer is None else {"flat_optimizer": flat_optimizer}  # None: the config's default
+    cfg = config.make_config("paper", variant=variant, agents=n, precision=precision, repr={"encoder_update": encoder_update},
+                             **flat)
     model = make_model(cfg, 3)
     groups = optimizer_groups(cfg, model)
     opt = make_optimizer(cfg, groups)
@@ -154,7 +155,7 @@ def main(argv=None):
     ap.add_argument("--strided-conv", default=networks.STRIDED_CONV,
                     help="comma-separated: space_to_depth, direct (networks.STRIDED_CONV: the GPU form of the trunk's "
                          "strided convolutions)")
-    ap.add_argument("--flat-optimizer", default="false",
+    ap.add_argument("--flat-optimizer", default=str(config.make_config("paper").flat_optimizer).lower(),
                     help="comma-separated: false, true (TrainConfig.flat_optimizer: each group's optimiser on one vector)")
     ap.add_argument("--cost", action="store_true", help="add XLA's flops and bytes per step (one seed) and their rates")
     args = ap.parse_args(argv)
@@ -176,12 +177,20 @@ def main(argv=None):
     forms = args.strided_conv.split(",")
     if set(forms) - set(networks.STRIDED_CONV_FORMS):
         ap.error(f"--strided-conv takes {', '.join(networks.STRIDED_CONV_FORMS)}; got {args.strided_conv!r}")
+    names = args.variants.split(",")
+    known = [v for v in names if v in variants.names()]
+    if known != names:
+        ap.error(f"--variants: unknown {', '.join(v for v in names if v not in known)}; known: {', '.join(variants.names())}")
+    stateful = [v for v in names if variants.get(v).observation != "rgbd"]
+    if stateful:
+        ap.error(f"--variants: {', '.join(stateful)} observe(s) the state vector and has no image learner to "
+                 f"time (images/s); the image variants: {', '.join(v for v in variants.names() if variants.get(v).observation == 'rgbd')}")
     extra = " GFLOP per step | GB per step | TFLOP/s | TB/s |" if args.cost else ""
     print("| variant | precision | seeds | seeds learner | anchor | encoder update | strided conv | flat optimizer | "
           "images per step and seed | "
           "images/s, all seeds | ms per step | compile s |" + extra)
     print("| --- | --- | ---: | --- | --- | --- | --- | --- | ---: | ---: | ---: | ---: |" + " ---: |" * (4 * args.cost), flush=True)
-    for v in args.variants.split(","):
+    for v in names:
         for p in map(int, args.pairs.split(",")):
             for prec in args.precision.split(","):
                 for k in map(int, args.seeds.split(",")):

@@ -5,6 +5,7 @@ epochs and minibatches) and reports the steady state and the extrapolated wall-c
 preset's full budget (compile included).
 
     python bench/train_throughput.py --preset paper --variant trvae --agents 4
+    python bench/train_throughput.py --variant trvae --strided-conv direct --set flat_optimizer=false   # the learner's older forms
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from trvae_jax import config  # noqa: E402
+from trvae_jax import config, networks  # noqa: E402
 from trvae_jax.trainer import make_train, seed_keys  # noqa: E402
 
 
@@ -35,7 +36,10 @@ def main(argv=None):
     ap.add_argument("--chunks", type=int, default=2)
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="sets",
                     help="any config field as train.py takes it, e.g. ppo.ppo_epoch=1, env.solver_iterations=4")
+    ap.add_argument("--strided-conv", default=networks.STRIDED_CONV, choices=networks.STRIDED_CONV_FORMS,
+                    help="networks.STRIDED_CONV: the GPU form of the image trunk's strided convolutions")
     args = ap.parse_args(argv)
+    networks.STRIDED_CONV = args.strided_conv  # read when the chunk is traced
     cfg = config.make_config(args.preset, variant=args.variant, task=args.task, agents=args.agents, action=args.action,
                              num_seeds=args.num_seeds,
                              **config.merge({"log": {"iters_per_chunk": args.iters_per_chunk}}, config.parse_sets(args.sets)))
@@ -54,7 +58,7 @@ def main(argv=None):
     steps = cfg.steps_per_iteration * args.iters_per_chunk * cfg.num_seeds
     full = comp + cfg.num_iterations / args.iters_per_chunk * dt
     dev = jax.devices()[0].device_kind
-    print(f"{dev}: {args.preset} {args.variant} set={args.sets} {args.task} {args.action} N={args.agents} seeds={cfg.num_seeds} E={cfg.ppo.num_envs} "
+    print(f"{dev}: {args.preset} {args.variant} set={args.sets} strided_conv={args.strided_conv} {args.task} {args.action} N={args.agents} seeds={cfg.num_seeds} E={cfg.ppo.num_envs} "
           f"T={cfg.ppo.num_steps}: compile {comp:.1f} s, {dt / args.iters_per_chunk:.2f} s per iteration, "
           f"{steps / dt:,.0f} env steps/s (all seeds); full budget {cfg.budget:,} steps/seed = {cfg.num_iterations} "
           f"iterations: {full / 60:.1f} min extrapolated (chunk times {[round(t, 2) for t in times]}); "
