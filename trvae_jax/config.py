@@ -260,7 +260,7 @@ def env_config(cfg: TrainConfig) -> MAQCConfig:
 
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
-    # tiny: two envs, short rollouts, one epoch; finishes in about a minute on 2 CPU cores
+    # tiny: two envs, short rollouts, one epoch; a few minutes on 2 CPU cores, mostly the compile
     "cpu-smoke": {
         "total_steps": 512,
         "ppo": {"num_envs": 2, "num_steps": 64, "ppo_epoch": 1, "num_mini_batch": 2},
