@@ -2,20 +2,20 @@
 # Short GPU measurements in one device call (or after a long run, in what is left of the call):
 #   bash bench/gpu_benches.sh [DEADLINE_S [GROUPS]]
 # GROUPS (quoted, space-separated) picks and orders: cmdbuf replay rollout latency nnls graphs
-# solver members learner profile iteration baselines contacts compact vision backends. The
-# default runs all but vision (which contacts holds), in this order: paper-preset TRVAE iterations with sleeping
-# landmarks under XLA's default CUDA graphs and with its loops and conds in them too; without and
-# with the landmarks' fall replayed; the rollout step on training's physics (env, policy, both;
-# issue 15's <= 1 ms); the block solve's Newton loop at the paper preset's E = 20 (MJX's
-# while_loop against a fixed count; the DYN layer's NNLS under a vmap over seeds; then both loops
-# with XLA's while loops in CUDA graphs), the learner's step at 5 seeds vmapped and looped
-# (seeds_learner) and 5, 10 and 40 seeds in one program against one, the learner's bf16 A/B and
-# its seed-batching, its profile by network layer and pass, whole TRVAE iterations with the learner's
-# older and current forms, the two baselines' end-to-end
-# throughput, the physics of backend="jax_contacts" against MJX's (then the vision env on it), the
-# closed form's drones-only and sleeping-landmark scenes with compact_contacts' sub-batch sizes a
-# factor 4 and 2 apart, and a paper-preset TRVAE iteration with each of the two backends, the
-# closed form also with sleeping landmarks.
+# solver members learner profile iteration baselines contacts compact vision backends. The default
+# runs all but vision (which contacts holds), in this order: paper-preset TRVAE iterations with
+# sleeping landmarks under XLA's default CUDA graphs and with its loops and conds in them too;
+# without and with the landmarks' fall replayed; the rollout step on training's physics (env,
+# policy, both; issue 15's <= 1 ms); the block solve's Newton loop at the paper preset's E = 20
+# (MJX's while_loop against a fixed count; the DYN layer's NNLS under a vmap over seeds; then both
+# loops with XLA's while loops in CUDA graphs), the learner's step at 5 seeds vmapped and looped
+# (seeds_learner) and 5, 10 and 40 seeds in one program against one, the learner's bf16 A/B and its
+# seed-batching, its profile by network layer and pass, whole TRVAE iterations with the learner's
+# older and current forms, the two baselines' end-to-end throughput, the physics of
+# backend="jax_contacts" against MJX's (then the vision env on it), the closed form's drones-only
+# and sleeping-landmark scenes with compact_contacts' sub-batch sizes a factor 4 and 2 apart, and a
+# paper-preset TRVAE iteration with each of the two backends, the closed form also with sleeping
+# landmarks.
 # Each bench has its own timeout, cut to what is left before DEADLINE_S (seconds of this script,
 # default 580), so that one that hangs cannot eat the call and the last ones are skipped cleanly.
 set -u

@@ -183,8 +183,9 @@ def main(argv=None):
         ap.error(f"--variants: unknown {', '.join(v for v in names if v not in known)}; known: {', '.join(variants.names())}")
     stateful = [v for v in names if variants.get(v).observation != "rgbd"]
     if stateful:
-        ap.error(f"--variants: {', '.join(stateful)} observe(s) the state vector and has no image learner to "
-                 f"time (images/s); the image variants: {', '.join(v for v in variants.names() if variants.get(v).observation == 'rgbd')}")
+        images = ", ".join(v for v in variants.names() if variants.get(v).observation == "rgbd")
+        ap.error(f"--variants: {', '.join(stateful)}: a state variant, no images to time (images/s); the image "
+                 f"variants: {images}")
     extra = " GFLOP per step | GB per step | TFLOP/s | TB/s |" if args.cost else ""
     print("| variant | precision | seeds | seeds learner | anchor | encoder update | strided conv | flat optimizer | "
           "images per step and seed | "

@@ -72,7 +72,6 @@ def test_a_budget_other_than_the_papers_is_its_own_method():
     assert report.method_name(config.make_config("paper", variant="truestate")) == "truestate[env.backend=jax_contacts]"
 
 
-
 def test_how_an_update_is_computed_is_not_a_method():
     """The optimiser's flat or leafwise form and the seeds' learner loop compute the same update
     (up to rounding): rows run before and after ``flat_optimizer``'s default changed stay one
@@ -83,6 +82,7 @@ def test_how_an_update_is_computed_is_not_a_method():
     assert names == {"trvae"}
     sep = config.make_config("paper", variant="trvae", flat_optimizer=False, repr={"encoder_update": "separate"}, **mjx)
     assert report.method_name(sep) == "trvae[repr.encoder_update=separate]"
+
 
 def test_table_row_against_the_paper(tmp_path):
     summaries = report.summarize_run(str(_fake_run(tmp_path)))
