@@ -178,10 +178,10 @@ def main(argv=None):
     if set(forms) - set(networks.STRIDED_CONV_FORMS):
         ap.error(f"--strided-conv takes {', '.join(networks.STRIDED_CONV_FORMS)}; got {args.strided_conv!r}")
     names = args.variants.split(",")
-    known = [v for v in names if v in variants.names()]
-    if known != names:
-        ap.error(f"--variants: unknown {', '.join(v for v in names if v not in known)}; known: {', '.join(variants.names())}")
-    stateful = [v for v in names if variants.get(v).observation != "rgbd"]
+    try:
+        stateful = [v for v in names if variants.get(v).observation != "rgbd"]
+    except KeyError as e:  # the registry's message names the known variants
+        ap.error(f"--variants: {e.args[0]}")
     if stateful:
         images = ", ".join(v for v in variants.names() if variants.get(v).observation == "rgbd")
         ap.error(f"--variants: {', '.join(stateful)}: a state variant, no images to time (images/s); the image "

@@ -206,7 +206,7 @@ class TrainConfig:
     GPU otherwise launches a few small kernels per leaf. The same update up to the rounding of the
     norm's sum, so a run's method name ignores it (``report``). The default since the learner's A/B
     on an H100 and this CPU (docs/benchmarks.md: a faster step and a faster compile on both);
-    ``false`` is the leafwise chain that every run before that commit used. A checkpoint resumes
+    ``false`` is the leafwise chain that every run before 6770cec used. A checkpoint resumes
     only under the setting it was saved with: an older run continues with ``--set
     flat_optimizer=false``."""
 

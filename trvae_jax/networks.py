@@ -49,7 +49,7 @@ s x s block of the input into channels and runs a stride-1 convolution of ceil(k
 (``_conv_space_to_depth``), the same function up to rounding. Read when a program is traced.
 "space_to_depth" is the default since ``bench/learner_throughput.py --strided-conv
 space_to_depth,direct`` on an H100 found it faster in fp32 and bf16 and quicker to compile
-(docs/benchmarks.md); GPU runs before that commit used "direct". The CPU program uses neither
+(docs/benchmarks.md); GPU runs before 6770cec used "direct". The CPU program uses neither
 (``_conv_patches``)."""
 
 
