@@ -96,21 +96,21 @@ g_members() {
   # members in one program (issue 13's sweep target: 5 seeds <= 1.5x one seed's wall-clock). At 370fa89
   # the learner's step vmapped over 5 seeds took 11x one seed's (H100); seeds_learner=loop (what the
   # default, auto, picks on one device) runs the seeds' updates one after another in the same program:
-  # the learner step both ways, then whole
-  # iterations (the closed form with sleeping landmarks, as the rows run) at 1 seed, at 5 both ways, and
-  # at 10 and 40 looped (the issue's 1/5/10/40 members)
+  # the learner step both ways, then whole iterations (the closed form with sleeping landmarks, as the
+  # rows run) at 1 seed and at 5, 10 and 40 looped (the issue's 1/5/10/40 members; the 5 vmapped
+  # seeds' iteration was 2.4x slower than looped at 47d2bbe and is not repeated). A one-seed
+  # program compiles for about 66 s (ba6a857): the timeouts leave the benches their chunks
+  # after it.
   local jcs="--set env.backend=jax_contacts --set env.sleeping_landmarks=true"
   run 100 python3 bench/learner_throughput.py --variants trvae --seeds 5 --seeds-learner vmap,loop
   # shellcheck disable=SC2086  # $jcs holds two --set pairs
-  run 100 python3 bench/train_throughput.py --variant trvae --num-seeds 1 $jcs | tail -1
+  run 150 python3 bench/train_throughput.py --variant trvae --num-seeds 1 $jcs | tail -1
   # shellcheck disable=SC2086
-  run 110 python3 bench/train_throughput.py --variant trvae --num-seeds 5 $jcs --set seeds_learner=loop | tail -1
+  run 180 python3 bench/train_throughput.py --variant trvae --num-seeds 5 $jcs --set seeds_learner=loop | tail -1
   # shellcheck disable=SC2086
-  run 110 python3 bench/train_throughput.py --variant trvae --num-seeds 5 $jcs --set seeds_learner=vmap | tail -1
+  run 200 python3 bench/train_throughput.py --variant trvae --num-seeds 10 $jcs --set seeds_learner=loop | tail -1
   # shellcheck disable=SC2086
-  run 130 python3 bench/train_throughput.py --variant trvae --num-seeds 10 $jcs --set seeds_learner=loop | tail -1
-  # shellcheck disable=SC2086
-  run 200 python3 bench/train_throughput.py --variant trvae --num-seeds 40 $jcs --set seeds_learner=loop --iters-per-chunk 1 | tail -1
+  run 230 python3 bench/train_throughput.py --variant trvae --num-seeds 40 $jcs --set seeds_learner=loop --iters-per-chunk 1 | tail -1
 }
 g_learner() {
   run 110 python3 bench/learner_throughput.py --variants trvae,pixels --precision fp32,bf16 --cost
