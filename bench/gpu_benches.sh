@@ -2,7 +2,7 @@
 # Short GPU measurements in one device call (or after a long run, in what is left of the call):
 #   bash bench/gpu_benches.sh [DEADLINE_S [GROUPS]]
 # GROUPS (quoted, space-separated) picks and orders: cmdbuf replay rollout latency nnls graphs
-# solver members learner profile iteration baselines contacts compact vision backends. The default
+# solver members learner profile iteration seed baselines contacts compact vision backends. The default
 # runs all but vision (which contacts holds), in this order: paper-preset TRVAE iterations with
 # sleeping landmarks under XLA's default CUDA graphs and with its loops and conds in them too;
 # without and with the landmarks' fall replayed; the rollout step on training's physics (env,
@@ -11,8 +11,8 @@
 # loops with XLA's while loops in CUDA graphs), the learner's step at 5 seeds vmapped and looped
 # (seeds_learner) and 5, 10 and 40 seeds in one program against one, the learner's bf16 A/B and its
 # seed-batching, its profile by network layer and pass and a whole iteration's by phase, whole
-# TRVAE iterations with the learner's older and current forms, the two baselines' end-to-end
-# throughput, the physics of backend="jax_contacts" against MJX's (then the vision env on it), the
+# TRVAE iterations with the learner's older and current forms, a whole 2M-step seed by train.py
+# with an empty and then a filled XLA cache, the two baselines' end-to-end throughput, the physics of backend="jax_contacts" against MJX's (then the vision env on it), the
 # closed form's drones-only and sleeping-landmark scenes with compact_contacts' sub-batch sizes a
 # factor 4 and 2 apart, and a paper-preset TRVAE iteration with each of the two backends, the
 # closed form also with sleeping landmarks.
@@ -20,7 +20,7 @@
 # default 580), so that one that hangs cannot eat the call and the last ones are skipped cleanly.
 set -u
 deadline=${1:-580}
-all_groups="cmdbuf replay rollout latency nnls graphs solver members learner profile iteration baselines contacts compact vision backends"
+all_groups="cmdbuf replay rollout latency nnls graphs solver members learner profile iteration seed baselines contacts compact vision backends"
 groups=${2:-${all_groups/ vision/}}
 for g in $groups; do
   case " $all_groups " in *" $g "*) ;; *) echo "unknown group: $g (the groups: $all_groups)" >&2; exit 2 ;; esac
@@ -141,6 +141,20 @@ g_iteration() {
     --iters-per-chunk 5 --chunks 4 | tail -1
   # shellcheck disable=SC2086
   run 130 python3 bench/train_throughput.py --variant trvae $jcs --iters-per-chunk 5 --chunks 4 | tail -1
+}
+g_seed() {
+  # issue 15's "2M steps, 1 seed, incl. compile <= 2 min", as a user meets it: one Flock-PID TRVAE
+  # seed of the rows (paper preset, fresh controllers, sleeping landmarks) by train.py from a fresh
+  # process and an empty XLA cache, then the same seed again from a new process with the cache the
+  # first filled (what a carried cache gives a resumed or repeated run; not yet shown on a GPU)
+  local d; d=$(mktemp -d)
+  for pass in cold warm; do
+    local t0=$SECONDS
+    JAX_COMPILATION_CACHE_DIR=$d/cache run 290 python3 train.py --variant trvae --reset-controller \
+      --set env.sleeping_landmarks=true --run-dir "$d/run-$pass" | grep -E "compiled|^done|^final|timed out"
+    echo "XLA cache $pass: $((SECONDS - t0)) s from the process's start to its end"
+  done
+  rm -rf "$d"
 }
 g_baselines() {
   # the minibatch step alone (MA2CL's with its auxiliary step; the paper: MA-TRVAE trains about 20 %
