@@ -144,6 +144,8 @@ def test_drone_at_rest_on_the_ground_stays_there():
     step = jax.jit(env.step)
     for _ in range(96):  # 2 s
         s = step(s, a)
+    # an eager reset's state is committed as the step's own output is: one compile, not two
+    assert step._cache_size() == 1
     z = np.asarray(s.drones.pos[:, 2])
     np.testing.assert_allclose(z, DRONE.collision_h / 2, atol=2e-3)
     assert np.abs(np.asarray(s.drones.vel)).max() < 1e-2

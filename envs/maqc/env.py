@@ -190,7 +190,7 @@ class MAQCEnv:
             data = contacts.initial_landmarks(self.num_landmarks, dt)
         key, sub = jax.random.split(key)
         frame = self._reset_frame() if self.vision else None
-        return EnvState(
+        state = EnvState(
             drones=drones,
             ctrl=control.PIDState.zeros(a, dt),
             data=data,
@@ -207,6 +207,12 @@ class MAQCEnv:
             frame=frame,
             sleep=None if self._sleep is None else jnp.zeros((), jnp.int32),
         )
+        if self._uses_mjx and not isinstance(key, jax.core.Tracer):
+            # Called eagerly, MJX's data comes committed to this process's device (make_data's
+            # device=) and the rest uncommitted; a jitted step would compile once for that mix
+            # and again for its own output, all committed. Commit all of it: one compile.
+            state = jax.device_put(state, jax.local_devices()[0])
+        return state
 
     # -- step -----------------------------------------------------------------------------------
     def step(self, state: EnvState, action: Array) -> EnvState:

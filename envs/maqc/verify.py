@@ -464,6 +464,7 @@ def _episode2(f, ci: int, fns, layer: str, fresh_ctrl: bool) -> tuple[float, flo
     if layer == "PID" and not fresh_ctrl:
         c9 = f["ctrl_state"][ci, -1]  # [A, 9] after episode 1
         s = s.replace(ctrl=control.PIDState(*(jnp.asarray(c9[:, 3 * i:3 * i + 3], dt) for i in range(3))))
+        s = jax.device_put(s, jax.local_devices()[0])  # committed as the step's output: one compile
     rpms, poss = [], []
     for k in range(f["ep2_actions"].shape[1]):
         a = jnp.asarray(f["ep2_actions"][ci, k], dt)
