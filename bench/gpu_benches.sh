@@ -12,10 +12,11 @@
 # (seeds_learner) and 5, 10 and 40 seeds in one program against one, the learner's bf16 A/B and its
 # seed-batching, its profile by network layer and pass and a whole iteration's by phase, whole
 # TRVAE iterations with the learner's older and current forms, a whole 2M-step seed by train.py
-# with an empty and then a filled XLA cache, the two baselines' end-to-end throughput, the physics of backend="jax_contacts" against MJX's (then the vision env on it), the
-# closed form's drones-only and sleeping-landmark scenes with compact_contacts' sub-batch sizes a
-# factor 4 and 2 apart, and a paper-preset TRVAE iteration with each of the two backends, the
-# closed form also with sleeping landmarks.
+# with an empty and then a filled XLA cache, the two baselines' end-to-end throughput, the physics
+# of backend="jax_contacts" against MJX's (then the vision env on it), the closed form's
+# drones-only and sleeping-landmark scenes with compact_contacts' sub-batch sizes a factor 4 and 2
+# apart, and a paper-preset TRVAE iteration with each of the two backends, the closed form also
+# with sleeping landmarks.
 # Each bench has its own timeout, cut to what is left before DEADLINE_S (seconds of this script,
 # default 580), so that one that hangs cannot eat the call and the last ones are skipped cleanly.
 set -u
