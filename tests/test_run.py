@@ -97,6 +97,8 @@ def test_a_run_resumed_on_another_tree_keeps_every_commit_it_ran_on(tmp_path, mo
     run(_cfg(total_steps=96, log={**log, "time_limit_s": 1e-3}), d, resume=True, quiet=True)  # iterations 3-4
     seg = json.load(open(os.path.join(d, "config.json")))["segments"]
     assert [(s["from_iteration"], s["versions"]["git"]) for s in seg] == [(0, "aaaaaaa"), (2, "bbbbbbb")]
+    # each process's compile seconds are in its own entry (no evaluation here: eval_every=0)
+    assert all(s["compile_s"] > 0 and s["eval_compile_s"] == 0 for s in seg)
     # rewound to the iteration-2 checkpoint and resumed on a third tree: the 'bbbbbbb' segment is gone
     for name in ("4", "4.json"):
         path = os.path.join(d, "checkpoints", name)
