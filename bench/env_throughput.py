@@ -42,7 +42,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import envs  # noqa: E402
-from envs.maqc import contacts  # noqa: E402
+from envs.maqc.options import EnvOptions  # noqa: E402
 
 VARIANTS = {
     "sphere": dict(),
@@ -81,8 +81,9 @@ def _reput(env):
     return env
 
 
-def make_env(task, n, action, variant, jacobian):
-    opts = dict(VARIANTS[variant])
+def make_env(task, n, action, variant, jacobian, **options):
+    """The env of a ``VARIANTS`` entry; ``options``: further env options (``sub_batch_ratio``)."""
+    opts = {**VARIANTS[variant], **options}
     opts.setdefault("obs", "kin")  # state observations: physics throughput (the camera has its own bench)
     contacts = opts.pop("_contacts", True)
     drone_landmark = opts.pop("_drone_landmark", True)
@@ -173,8 +174,8 @@ def main(argv=None):
     ap.add_argument("--solver", default=None, help="MJX constraint solver: newton (the env's) or cg")
     ap.add_argument("--iterations", type=int, default=None, help="solver iterations (env default 2)")
     ap.add_argument("--ls-iterations", type=int, default=None, help="line-search iterations (env default 4)")
-    ap.add_argument("--touching-ratio", default=str(contacts.TOUCHING_BATCH_RATIO),
-                    help="comma-separated: contacts.TOUCHING_BATCH_RATIO, the ratio between the sizes of the "
+    ap.add_argument("--touching-ratio", default=str(EnvOptions.sub_batch_ratio),
+                    help="comma-separated: the env option sub_batch_ratio, the ratio between the sizes of the "
                          "sub-batches of the touching (and the awake) envs")
     ap.add_argument("--json", default=None, help="append results as JSON lines to this file")
     args = ap.parse_args(argv)
@@ -188,9 +189,8 @@ def main(argv=None):
     print("| variant | N | E | touching ratio | env steps/s | drone steps/s | compile s |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |", flush=True)
     for variant, ratio in ((v, r) for v in args.variants.split(",") for r in ratios):
-        contacts.TOUCHING_BATCH_RATIO = ratio  # read when the step is traced; each bench traces anew
         for n in map(int, args.agents.split(",")):
-            env = make_env(args.task, n, args.action, variant, args.jacobian)
+            env = make_env(args.task, n, args.action, variant, args.jacobian, sub_batch_ratio=ratio)
             if args.solver or args.iterations or args.ls_iterations:
                 env = set_solver(env, args.solver, args.iterations, args.ls_iterations)
             for e in map(int, args.envs.split(",")):

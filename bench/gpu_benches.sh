@@ -177,7 +177,7 @@ g_contacts() {
 }
 g_compact() {
   # compact_contacts' sub-batches (the default; against the whole batch's path at c6943d8 and
-  # 1d4fd8f, docs/benchmarks.md) with sizes a factor 4 apart (TOUCHING_BATCH_RATIO's default)
+  # 1d4fd8f, docs/benchmarks.md) with sizes a factor 4 apart (env.sub_batch_ratio's default)
   # and 2: the closed form's drones-only scene (issue 15's >= 10M env steps/s), then the
   # landmarks' scene with sleeping landmarks, whose E = 32,768 the 200 s cut at 1d4fd8f
   run 200 python3 bench/env_throughput.py --envs 8192,32768 --agents 4 --variants jax_contacts \

@@ -14,6 +14,7 @@ from trvae_jax import config
     (dict(physics="ODE"), "physics='ODE'"),
     (dict(obs_noise="agent", obs_noise_std=(1.0,)), "one sigma per agent"),
     (dict(compact_contacts="yes"), "compact_contacts must be true or false"),
+    (dict(sub_batch_ratio=1), "sub_batch_ratio must be an integer >= 2, got 1"),
 ])
 def test_env_construction(kwargs, words):
     with pytest.raises(ValueError, match=words):

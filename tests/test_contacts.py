@@ -270,15 +270,13 @@ def test_drone_steps_solve_only_the_touching_envs_under_batch_axis():
     drones, _ = _drone_step_cases(env)
     rpm = jnp.broadcast_to(jnp.asarray([1.02, 0.98, 1.01])[:, None] * DRONE.hover_rpm, (3, 4))
     lay, c, n = env._contacts, env.c, env.c.aggr_phy_steps
-    assert contacts.touching_batches(16, 1) == (1, 4, 16) and contacts.touching_batches(20) == (20,)
+    assert contacts.touching_batches(16, smallest=1) == (1, 4, 16) and contacts.touching_batches(20) == (20,)
     assert contacts.touching_batches(32768) == (128, 512, 2048, 8192, 32768)
-    with pytest.MonkeyPatch.context() as mp:  # TOUCHING_BATCH_RATIO spaces the sizes
-        mp.setattr(contacts, "TOUCHING_BATCH_RATIO", 2)
-        assert contacts.touching_batches(1000) == (125, 250, 500, 1000)
-        assert contacts.touching_batches(1024, 64) == (64, 128, 256, 512, 1024)
-        mp.setattr(contacts, "TOUCHING_BATCH_RATIO", 1)  # would never shrink: refused by name
-        with pytest.raises(ValueError, match="TOUCHING_BATCH_RATIO must be an integer >= 2, got 1"):
-            contacts.touching_batches(1024)
+    # the env option sub_batch_ratio spaces the sizes
+    assert contacts.touching_batches(1000, 2) == (125, 250, 500, 1000)
+    assert contacts.touching_batches(1024, 2, 64) == (64, 128, 256, 512, 1024)
+    with pytest.raises(ValueError, match="sub_batch_ratio must be an integer >= 2, got 1"):
+        contacts.touching_batches(1024, 1)  # would never shrink: refused by name
 
     def once(d, axes, batch_axis=None):
         return contacts.drone_steps(lay, c, d, rpm, "PYB", env.cfg.solver_iterations, env.cfg.ls_iterations, n,
@@ -332,6 +330,17 @@ def _eqns(jaxpr):
             for sub in p if isinstance(p, (tuple, list)) else (p,):
                 if hasattr(sub, "jaxpr"):
                     yield from _eqns(sub.jaxpr)
+
+
+def test_the_env_option_sub_batch_ratio_spaces_step_batch_s_sub_batches():
+    """``sub_batch_ratio`` reaches ``step_batch``: at E = 256 the touching envs' switch has a branch
+    for none touching and one per size of ``touching_batches(256, r)``: 64 and 256 with r = 4,
+    64, 128 and 256 with r = 2 (traced only, nothing compiles)."""
+    for r, sizes in ((4, (64, 256)), (2, (64, 128, 256))):
+        env = envs.make("flock", 3, "PID", obs="kin", backend="jax_contacts", sub_batch_ratio=r)
+        s = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 256))
+        jaxpr = jax.make_jaxpr(env.step_batch)(s, jnp.zeros((256, 3, env.action_size))).jaxpr
+        assert max(len(e.params["branches"]) for e in _eqns(jaxpr) if e.primitive.name == "cond") == 1 + len(sizes)
 
 
 def test_landing_and_resting_landmarks_agree_with_mjx():

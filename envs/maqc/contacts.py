@@ -48,6 +48,7 @@ from envs.maqc import dynamics, scene
 from envs.maqc import rotation as rot
 from envs.maqc.constants import CF2X, LANDMARK_INIT_POS, LANDMARK_NAMES
 from envs.maqc.contact_solver import _small_cholesky_solve
+from envs.maqc.options import EnvOptions
 
 _SKIN = 1e-3  # m: MJX's plane_convex keeps the box corners within this of the deepest one
 _BOX_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
@@ -571,23 +572,18 @@ env's batched step its awake envs with sleeping landmarks (``compact_contacts``)
 a batch is small enough for the GPU to wait on kernel launches (the paper preset's E = 20), where
 a gather and a scatter would add kernels and save no time (not measured apart)."""
 
-TOUCHING_BATCH_RATIO = 4
-"""The ratio between consecutive sub-batch sizes (``touching_batches``): a smaller ratio fits the
-touching envs more tightly and compiles more copies of the solve, one a size
-(``bench/env_throughput.py --touching-ratio`` compares them)."""
-
 TOUCHING_AXIS = "touching_envs"
 """The ``vmap`` axis of the touching envs' sub-batch (``drone_steps``' ``batch_axis``)."""
 
 
-def touching_batches(size: int, smallest: int | None = None) -> tuple[int, ...]:
+def touching_batches(size: int, ratio: int = EnvOptions.sub_batch_ratio, smallest: int | None = None) -> tuple[int, ...]:
     """The sub-batch sizes of a batch of ``size`` envs, ascending: ``size // r``, ``size // r**2``,
-    ... (r = ``TOUCHING_BATCH_RATIO``) down to ``smallest`` (default ``MIN_TOUCHING_BATCH``), then
-    ``size`` itself (the whole batch, no gather)."""
+    ... (r = ``ratio``) down to ``smallest`` (default ``MIN_TOUCHING_BATCH``), then ``size`` itself
+    (the whole batch, no gather)."""
     smallest = MIN_TOUCHING_BATCH if smallest is None else smallest
-    r = TOUCHING_BATCH_RATIO
-    if isinstance(r, bool) or not isinstance(r, int) or r < 2:
-        raise ValueError(f"contacts.TOUCHING_BATCH_RATIO must be an integer >= 2, got {r!r}")
+    r = ratio
+    if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or r < 2:
+        raise ValueError(f"sub_batch_ratio must be an integer >= 2, got {r!r}")
     sizes, k = [size], size // r
     while k >= max(smallest, 1):
         sizes.insert(0, k)
@@ -618,7 +614,7 @@ def in_sub_batches(flag: Array, count: Array, sizes: tuple[int, ...], base, part
 
 def drone_steps(lay: ContactLayout, c: CF2X, drones, rpm: Array, mode: str, iterations: int,
                 ls_iterations: int, steps: int, axes: tuple[str, ...] = (), batch_axis: str | None = None,
-                smallest_batch: int | None = None):
+                smallest_batch: int | None = None, batch_ratio: int = EnvOptions.sub_batch_ratio):
     """``steps`` physics steps of a scene without landmarks (``lay.num_landmarks == 0``: the
     state-only scene, or the drones of an env whose landmarks sleep): (drones, contact [A]).
 
@@ -634,7 +630,7 @@ def drone_steps(lay: ContactLayout, c: CF2X, drones, rpm: Array, mode: str, iter
 
     ``batch_axis`` (one of ``axes``: the envs' ``vmap``, ``step_batch``'s): under that ``vmap`` the
     steps are redone only for the envs that touch something, gathered into the smallest sub-batch
-    of ``touching_batches`` that holds them (taken over the other axes too, so that it stays a
+    of ``touching_batches`` (``batch_ratio`` apart) that holds them (taken over the other axes too, so that it stays a
     branch), and scattered back; the others keep their free flight. Without it, once one env of
     the batch touches, every env redoes its steps with the solve, and a large batch, where some env
     touches on most steps, pays the solve for all. The result is the same: an env without an
@@ -687,7 +683,7 @@ def drone_steps(lay: ContactLayout, c: CF2X, drones, rpm: Array, mode: str, iter
             count = jax.lax.pmax(count, outer)
         solve_all = jax.vmap(lambda d, r_: solved(d, r_, (TOUCHING_AXIS,) + outer), axis_name=TOUCHING_AXIS)
         with jax.named_scope("touching_envs"):
-            out = in_sub_batches(hit, count, touching_batches(size, smallest_batch),
+            out = in_sub_batches(hit, count, touching_batches(size, batch_ratio, smallest_batch),
                                  lambda: (flown, jnp.zeros((size, a), bool)), solve_all,
                                  lambda: solve_all(d0, r), (d0, r))
         return out, jax.tree.map(lambda _: True, out)

@@ -300,7 +300,7 @@ class MAQCEnv:
 
         full = jax.vmap(lambda st, a: self._step(st, a, render=render, physics="full", axes=axes),
                         axis_name=_ENV_AXIS)  # the awake envs again, in the full scene
-        sizes = contacts.touching_batches(asleep.size) if self.cfg.compact_contacts else (asleep.size,)
+        sizes = contacts.touching_batches(asleep.size, self.cfg.sub_batch_ratio) if self.cfg.compact_contacts else (asleep.size,)
         return contacts.in_sub_batches(awake, n_awake, sizes, batch("frozen"), full, full_held, (states, actions))
 
     def _reach_args(self, state: EnvState) -> tuple:
@@ -446,7 +446,8 @@ class MAQCEnv:
         with jax.named_scope("physics"):
             batch_axis = _ENV_AXIS if cfg.compact_contacts and _ENV_AXIS in axes else None
             return contacts.drone_steps(lay, self.c, drones, rpm, cfg.physics, cfg.solver_iterations,
-                                        cfg.ls_iterations, self.c.aggr_phy_steps, axes, batch_axis)
+                                        cfg.ls_iterations, self.c.aggr_phy_steps, axes, batch_axis,
+                                        batch_ratio=cfg.sub_batch_ratio)
 
     def _frozen_substeps(self, drones, data, rpm: Array, axes: tuple[str, ...] = ()):
         """``_substeps`` with the landmarks asleep: the drones step in the drones-only scene (their

@@ -93,6 +93,11 @@ class EnvOptions:
     something (``contacts.drone_steps``); with ``sleeping_landmarks``, the full scene for the envs
     whose landmarks are awake (``MAQC._physics_batch``). The same results as ``vmap(step)``; False
     is the whole-batch path, kept to measure what the gather saves (docs/benchmarks.md)."""
+    sub_batch_ratio: int = 4
+    """The ratio between ``compact_contacts``' sub-batch sizes (E/r, E/r**2, ... down to 64; the
+    whole batch, no smaller than that, at the paper preset's E = 20): 2 fits the touching envs
+    more tightly than 4, for more copies of the solve to compile. docs/benchmarks.md has the
+    GPU's A/B at E = 8,192 and 32,768."""
     sleeping_landmarks: bool = False
     """Speed option (the original never lets a landmark sleep): landmarks at rest with no drone
     near leave the solve, frozen, and the drones step with the drones-only model until a drone
@@ -166,6 +171,9 @@ def validate(cfg: MAQCConfig) -> None:
                          "'sphere' or 'none' (the cylinder-cylinder pair needs MJX: backend='mjx')")
     if not isinstance(cfg.compact_contacts, (bool, np.bool_)):
         raise ValueError(f"compact_contacts must be true or false, got {cfg.compact_contacts!r}")
+    r = cfg.sub_batch_ratio
+    if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or r < 2:
+        raise ValueError(f"sub_batch_ratio must be an integer >= 2, got {r!r}")
     if not isinstance(cfg.sleeping_landmarks, (bool, np.bool_)):
         raise ValueError(f"sleeping_landmarks must be true or false, got {cfg.sleeping_landmarks!r}")
     if cfg.sleeping_landmarks:
