@@ -108,12 +108,14 @@ def test_a_run_resumed_on_another_tree_keeps_every_commit_it_ran_on(tmp_path, mo
     seg = json.load(open(os.path.join(d, "config.json")))["segments"]
     assert [(s["from_iteration"], s["versions"]["git"]) for s in seg] == [(0, "aaaaaaa"), (2, "ccccccc")]
     assert report.summarize_run(d)[0]["commit"] == "aaaaaaa+ccccccc"
+    assert report.summarize_run(d)[0]["compile_s"] == pytest.approx(sum(s["compile_s"] for s in seg), abs=0.01)
     # a config.json written before segments were kept reads as one segment from iteration 0
     meta = json.load(open(os.path.join(d, "config.json")))
     meta["versions"]["git"] = "ddddddd"
     del meta["segments"]
     json.dump(meta, open(os.path.join(d, "config.json"), "w"))
     assert report.summarize_run(d)[0]["commit"] == "ddddddd"
+    assert report.summarize_run(d)[0]["compile_s"] is None  # not recorded then
 
 
 def _in_turn(seeds, pattern, variants=("truestate",), **kw):

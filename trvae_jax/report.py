@@ -122,6 +122,9 @@ def summarize_run(run_dir: str) -> list[dict]:
     segs = meta.get("segments") or [{"versions": meta.get("versions", {})}]
     commit = "+".join(dict.fromkeys(str(g["versions"].get("git"))[:7] for g in segs if g["versions"].get("git"))) or None
     card = " + ".join(dict.fromkeys(g["versions"]["device"] for g in segs if g["versions"].get("device"))) or None
+    # every process's chunk compile (recorded since d5ddded); None where a segment has none recorded
+    compiles = [g.get("compile_s") for g in segs]
+    compile_s = round(float(sum(compiles)), 2) if None not in compiles else None
     out = []
     for k in range(cfg.num_seeds):
         s = {
@@ -129,7 +132,7 @@ def summarize_run(run_dir: str) -> list[dict]:
             "env_steps": end, "budget": cfg.budget, "complete": end >= cfg.budget,
             "final_train_return": _final(steps, ret[:, k], end),
             "final_eval_return": _final(ev_steps, ev[:, k], end) if len(evals) else float("nan"),
-            "train_s": float(np.nanmax(wall)) if np.isfinite(wall).any() else None,
+            "train_s": float(np.nanmax(wall)) if np.isfinite(wall).any() else None, "compile_s": compile_s,
             "curve": dict(zip(("env_steps", "train_return"), _downsample(steps, ret[:, k]))),
             "eval_curve": dict(zip(("env_steps", "eval_return"), _downsample(ev_steps, ev[:, k]))) if len(evals) else {},
             "wall_curve": dict(zip(("wall_s", "train_return"), _downsample(wall, ret[:, k]))),
