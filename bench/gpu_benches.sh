@@ -14,9 +14,9 @@
 # TRVAE iterations with the learner's older and current forms, a whole 2M-step seed by train.py
 # with an empty and then a filled XLA cache, the two baselines' end-to-end throughput, the physics
 # of backend="jax_contacts" against MJX's (then the vision env on it), the closed form's
-# drones-only and sleeping-landmark scenes with compact_contacts' sub-batch sizes a factor 4 and 2
-# apart, and a paper-preset TRVAE iteration with each of the two backends, the closed form also
-# with sleeping landmarks.
+# sleeping-landmark and drones-only scenes and the vision env with compact_contacts' sub-batch
+# sizes a factor 4 and 2 apart, and a paper-preset TRVAE iteration with each of the two backends,
+# the closed form also with sleeping landmarks.
 # Each bench has its own timeout, cut to what is left before DEADLINE_S (seconds of this script,
 # default 580), so that one that hangs cannot eat the call and the last ones are skipped cleanly.
 set -u
@@ -178,11 +178,17 @@ g_contacts() {
 g_compact() {
   # compact_contacts' sub-batches (the default; against the whole batch's path at c6943d8 and
   # 1d4fd8f, docs/benchmarks.md) with sizes a factor 4 apart (env.sub_batch_ratio's default)
-  # and 2: the closed form's drones-only scene (issue 15's >= 10M env steps/s), then the
-  # landmarks' scene with sleeping landmarks, whose E = 32,768 the 200 s cut at 1d4fd8f
-  run 200 python3 bench/env_throughput.py --envs 8192,32768 --agents 4 --variants jax_contacts \
-    --touching-ratio 4,2 --repeats 2
+  # and 2: the landmarks' scene with sleeping landmarks, whose E = 32,768 the 200 s cut at 1d4fd8f
+  # and the call's end at 7e7e17d; the vision env (issue 15's >= 1M env steps/s; 750k at c6943d8
+  # with 4), whose awake envs' sub-batches the same ratio spaces; last the closed form's
+  # drones-only scene (issue 15's >= 10M env steps/s: 10.28M with 2 at 7e7e17d)
   run 250 python3 bench/env_throughput.py --envs 32768 --agents 4 --variants landmarks_jax_contacts_sleep \
+    --touching-ratio 4,2 --repeats 2
+  for r in 4 2; do
+    run 150 python3 bench/camera_throughput.py --what env --envs 32768 --agents 4 --repeats 2 \
+      --set backend=jax_contacts --set sleeping_landmarks=true --set sub_batch_ratio=$r
+  done
+  run 200 python3 bench/env_throughput.py --envs 8192,32768 --agents 4 --variants jax_contacts \
     --touching-ratio 4,2 --repeats 2
 }
 g_vision() {
