@@ -576,7 +576,8 @@ TOUCHING_AXIS = "touching_envs"
 """The ``vmap`` axis of the touching envs' sub-batch (``drone_steps``' ``batch_axis``)."""
 
 
-def touching_batches(size: int, ratio: int = EnvOptions.sub_batch_ratio, smallest: int | None = None) -> tuple[int, ...]:
+def touching_batches(size: int, ratio: int = EnvOptions.sub_batch_ratio,
+                     smallest: int | None = None) -> tuple[int, ...]:
     """The sub-batch sizes of a batch of ``size`` envs, ascending: ``size // r``, ``size // r**2``,
     ... (r = ``ratio``) down to ``smallest`` (default ``MIN_TOUCHING_BATCH``), then ``size`` itself
     (the whole batch, no gather)."""
@@ -630,8 +631,8 @@ def drone_steps(lay: ContactLayout, c: CF2X, drones, rpm: Array, mode: str, iter
 
     ``batch_axis`` (one of ``axes``: the envs' ``vmap``, ``step_batch``'s): under that ``vmap`` the
     steps are redone only for the envs that touch something, gathered into the smallest sub-batch
-    of ``touching_batches`` (``batch_ratio`` apart) that holds them (taken over the other axes too, so that it stays a
-    branch), and scattered back; the others keep their free flight. Without it, once one env of
+    of ``touching_batches`` (sizes ``batch_ratio`` apart) that holds them (taken over the other
+    axes too, so that it stays a branch), and scattered back; the others keep their free flight. Without it, once one env of
     the batch touches, every env redoes its steps with the solve, and a large batch, where some env
     touches on most steps, pays the solve for all. The result is the same: an env without an
     active row gets the free flight from the solve as well (``physics_step``).

@@ -300,7 +300,8 @@ class MAQCEnv:
 
         full = jax.vmap(lambda st, a: self._step(st, a, render=render, physics="full", axes=axes),
                         axis_name=_ENV_AXIS)  # the awake envs again, in the full scene
-        sizes = contacts.touching_batches(asleep.size, self.cfg.sub_batch_ratio) if self.cfg.compact_contacts else (asleep.size,)
+        sizes = (contacts.touching_batches(asleep.size, self.cfg.sub_batch_ratio) if self.cfg.compact_contacts
+                 else (asleep.size,))
         return contacts.in_sub_batches(awake, n_awake, sizes, batch("frozen"), full, full_held, (states, actions))
 
     def _reach_args(self, state: EnvState) -> tuple:
