@@ -634,8 +634,9 @@ def drone_steps(lay: ContactLayout, c: CF2X, drones, rpm: Array, mode: str, iter
     of ``touching_batches`` (sizes ``batch_ratio`` apart) that holds them (taken over the other
     axes too, so that it stays a branch), and scattered back; the others keep their free flight.
     Without it, once one env of the batch touches, every env redoes its steps with the solve, and
-    a large batch, where some env touches on most steps, pays the solve for all. The result is the same: an env without an
-    active row gets the free flight from the solve as well (``physics_step``).
+    a large batch, where some env touches on most steps, pays the solve for all. The result is the
+    same: an env without an active row gets the free flight from the solve as well
+    (``physics_step``).
     """
     assert lay.num_landmarks == 0, "drone_steps is for a scene without landmarks"
     assert batch_axis is None or batch_axis in axes, f"batch_axis {batch_axis!r} is not one of axes {axes}"
