@@ -134,6 +134,10 @@ def test_runs_in_turn_reuse_their_program_and_match_each_run_alone(tmp_path):
     assert [s["run_dir"] for s in out] == [pattern.format(variant=v, seed=s) for s in (0, 1) for v in ("truestate", "pixels")]
     assert out[2]["trainer"] is out[0]["trainer"] and out[3]["trainer"] is out[1]["trainer"]
     assert out[1]["trainer"] is not out[0]["trainer"]
+    last_segment = lambda d: json.load(open(os.path.join(d, "config.json")))["segments"][-1]  # noqa: E731
+    # each run dir records whether its program was compiled for it or reused (seed 1's are reused)
+    assert [last_segment(pattern.format(variant=v, seed=s))["reused_program"]
+            for s in (0, 1) for v in ("truestate", "pixels")] == [False, False, True, True]
     strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_s" and not k.startswith("perf/")} for r in rows]  # noqa: E731
     assert strip(_rows(pattern.format(variant="truestate", seed=1))) == strip(_rows(alone))
     assert strip(_rows(pattern.format(variant="truestate", seed=0))) != strip(_rows(alone))

@@ -69,14 +69,15 @@ def _segments(run_dir: str, iteration: int, versions: dict) -> list[dict]:
     return [s for s in earlier if s["from_iteration"] < iteration] + [{"from_iteration": iteration, "versions": versions}]
 
 
-def _record_compile(run_dir: str, chunk_s: float, eval_s: float) -> None:
+def _record_compile(run_dir: str, chunk_s: float, eval_s: float, reused: bool) -> None:
     """This process's compile seconds (the training chunk's, the evaluation's beside it) in its
     entry of config.json's ``segments``, so that a run dir says what each machine's compile cost
-    (a filled XLA cache shows as a short one), not only the console."""
+    (a filled XLA cache shows as a short one), not only the console. ``reused``: the program was
+    an earlier run's (``run_in_turn``), so the seconds are only its lookup."""
     path = os.path.join(run_dir, "config.json")
     with open(path) as f:
         meta = json.load(f)
-    meta["segments"][-1].update(compile_s=round(chunk_s, 2), eval_compile_s=round(eval_s, 2))
+    meta["segments"][-1].update(compile_s=round(chunk_s, 2), eval_compile_s=round(eval_s, 2), reused_program=reused)
     with open(path, "w") as f:
         json.dump(meta, f, indent=1)
 
@@ -283,8 +284,8 @@ def run(cfg: config_lib.TrainConfig, run_dir: str | None = None, resume: bool = 
         f"compiled the training chunk ({per_chunk} iterations) in {compile_s:.1f} s"
         + (f", the evaluation in {eval_compile_s:.1f} s beside it ({both_s:.1f} s for both)" if evaluate else ""))
 
-    for p in points if main and not reused else []:
-        _record_compile(p.dir, compile_s, eval_compile_s)
+    for p in points if main else []:
+        _record_compile(p.dir, compile_s, eval_compile_s, reused)
     summary: dict = {"compile_s": compile_s, "eval_compile_s": eval_compile_s, "compile_both_s": both_s, "run_dir": run_dir}
     wall0 = time.perf_counter()
     chunk_times = []
