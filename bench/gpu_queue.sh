@@ -37,6 +37,7 @@ for spec in "$@"; do
   NO_CACHE_PACK=1 bash bench/gpu_call.sh "$name" "$left" $args 2>&1 | tee "$log" | grep -v '^it \|eval: det\|^  [0-9]'
   # run_transfer.py pack's line of a run dir that reached its budget and came back in full
   grep -qE "^  $name: iteration ([0-9]+) of \1, whole$" "$log" && touch "runs/$name/.came_back_whole"
+  rm -f "$log"
 done
 if [ -n "${OUT:-}" ]; then
   tmp=$(mktemp -d) && pack_cache "$tmp" && [ -f "$tmp/jax-cache-gpu.tgz" ] && mv "$tmp/jax-cache-gpu.tgz" "$OUT/"
